@@ -1,0 +1,584 @@
+//! Rejecting unusable features (SPEC section 7, ch. 3.4, table 5.2).
+//!
+//! Per feature, against a reference camera velocity `vbar` (from the IMU:
+//! "forward", VW; or from a robust optical solve: "backward", RW), with
+//! `a_i = x^_i (-vbar)` and `b_i = x^_i (xdot_i - w^ x_i)` (source convention):
+//!
+//! - parallelism [3.46]: the angle between `a_i` and `b_i`. For a static
+//!   point on *any* plane they are parallel (cosine +1 here; the source gets
+//!   -1 because it plugs the true-sign velocity into the source-sign formula).
+//!   Moving and mirrored points deviate.
+//! - distance [3.47]: `d_i = |a_i| / |b_i| * n^T x_i`, the distance of the
+//!   plane the point would have to lie on.
+//! - misfit (the residual [3.43]/[3.44] scaled by `(n^T x_i)/d`):
+//!   `|a_i (n^T x_i)/d - b_i|`, in flow units (1/s).
+//!
+//! Plane grouping: sort the `d_i`, cut where neighbours lie further apart
+//! than the expected spread of one plane, judge each interval by its
+//! moments [3.48], keep the plane the sonar sees. The backward reference is a
+//! least-median-of-squares fit over random two-point sets (two points give
+//! four equations for three unknowns), robust to anything below 50 %
+//! outliers; the kept set is refined by least squares with a MAD-scaled
+//! misfit test.
+//!
+//! All buffers are sized at construction: no allocation per call.
+
+use nalgebra::{Vector2, Vector3};
+
+use crate::moments::Moments;
+use crate::rng::Rng;
+use crate::solve::{
+    check_geometry, finish, usable, BlockQr, FeatureMotion, Geometry, LsqAccumulator,
+    OpticalVelocity, SolveConfig,
+};
+use crate::CoreError;
+
+/// Median of |e| for a 2-D isotropic Gaussian of unit sigma: sqrt(2 ln 2).
+const RAYLEIGH_MEDIAN: f64 = 1.177_410_022_515_474_6;
+/// Most plane groups kept per call.
+const MAX_GROUPS: usize = 32;
+
+/// Settings of the rejection. `Default` is what the CLI and the loop use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RejectConfig {
+    pub solve: SolveConfig,
+    /// Noise of the image motion, 1/s. `None`: estimated from the data (MAD).
+    pub flow_sigma: Option<f64>,
+    /// Misfit above this many sigmas rejects a point (2-dof: 3.5 keeps 99.8 %).
+    pub misfit_sigmas: f64,
+    /// Parallelism: angle deviations above this many predicted sigmas reject.
+    pub angle_sigmas: f64,
+    /// Plane grouping cuts between sorted distances further apart than this
+    /// many predicted sigmas of one plane.
+    pub gap_sigmas: f64,
+    /// A point whose predicted distance sigma exceeds this fraction of its
+    /// distance says nothing about its plane (near the focus of expansion).
+    pub max_relative_distance_sigma: f64,
+    /// Fewest points for a plane group to be used.
+    pub min_group: usize,
+    /// Two-point hypotheses of the robust start.
+    pub hypotheses: usize,
+    /// Refinement rounds of solve + misfit test.
+    pub refine_rounds: usize,
+    /// Image point (normalised) where the sonar beam meets the ground; the
+    /// group holding the point nearest to it is the sonar's plane.
+    pub sonar_image_point: Vector2<f64>,
+    /// Seed of the hypothesis sampler (reseeded per call: same input, same answer).
+    pub seed: u64,
+}
+
+impl Default for RejectConfig {
+    fn default() -> Self {
+        Self {
+            solve: SolveConfig::default(),
+            flow_sigma: None,
+            misfit_sigmas: 3.5,
+            angle_sigmas: 3.5,
+            gap_sigmas: 3.0,
+            max_relative_distance_sigma: 0.25,
+            min_group: 4,
+            hypotheses: 96,
+            refine_rounds: 3,
+            sonar_image_point: Vector2::zeros(),
+            seed: 0x5EED_F10E,
+        }
+    }
+}
+
+/// How an interval of sorted distances looks by its moments (ch. 3.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlaneClass {
+    /// One Gaussian: a plane.
+    Gaussian,
+    /// One Gaussian plus a tail: mean off the middle or skewed.
+    GaussianWithTail,
+    /// Variance too large for one plane.
+    SeveralGaussians,
+    /// Kurtosis far from 3: noise, not a plane.
+    NoGaussian,
+    /// Too few points to judge.
+    TooFew,
+}
+
+/// One interval of the sorted per-feature distances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlaneGroup {
+    pub lo: f64,
+    pub hi: f64,
+    pub moments: Moments,
+    /// Mean predicted variance of the member distances (the error model).
+    pub predicted_variance: f64,
+    pub class: PlaneClass,
+    /// Smallest image distance of a member to the sonar's image point.
+    pub nearest_to_sonar: f64,
+}
+
+/// What the rejection did, counted.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RejectStats {
+    pub input: usize,
+    /// Non-finite or behind the plane.
+    pub unusable: usize,
+    /// Failed the parallelism test (moving or mirrored).
+    pub rejected_motion: usize,
+    /// On another plane, or in a group too small to use.
+    pub rejected_plane: usize,
+    /// Failed the final misfit test.
+    pub rejected_misfit: usize,
+    pub used: usize,
+    pub groups: usize,
+    /// Flow noise used for the tests, 1/s.
+    pub flow_sigma: f64,
+    /// Mean distance of the chosen group (the plane's distance as the
+    /// reference velocity sees it), m.
+    pub chosen_plane_distance: f64,
+}
+
+impl RejectStats {
+    pub fn rejected(&self) -> usize {
+        self.input - self.used
+    }
+}
+
+/// Per-feature state during one call.
+#[derive(Debug, Clone, Copy, Default)]
+struct Feat {
+    usable: bool,
+    keep: bool,
+    informative: bool,
+    score: f64,
+    distance: f64,
+    distance_sigma: f64,
+}
+
+/// The rejection workspace: buffers for up to `capacity` points.
+#[derive(Debug, Clone)]
+pub struct Rejector {
+    cfg: RejectConfig,
+    feats: Vec<Feat>,
+    scratch: Vec<f64>,
+    order: Vec<u32>,
+    samples: Vec<f64>,
+    groups: Vec<PlaneGroup>,
+    inliers: Vec<bool>,
+}
+
+impl Rejector {
+    pub fn new(capacity: usize, cfg: RejectConfig) -> Self {
+        Self {
+            cfg,
+            feats: Vec::with_capacity(capacity),
+            scratch: Vec::with_capacity(capacity),
+            order: Vec::with_capacity(capacity),
+            samples: Vec::with_capacity(capacity),
+            groups: Vec::with_capacity(MAX_GROUPS),
+            inliers: Vec::with_capacity(capacity),
+        }
+    }
+
+    pub fn config(&self) -> &RejectConfig {
+        &self.cfg
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.feats.capacity()
+    }
+
+    /// Which of the last call's points entered the final solve.
+    pub fn inliers(&self) -> &[bool] {
+        &self.inliers
+    }
+
+    /// The plane groups of the last call, sorted by distance.
+    pub fn groups(&self) -> &[PlaneGroup] {
+        &self.groups
+    }
+
+    /// Backward (RW): robust optical reference, then the tests, then the solve.
+    pub fn solve_backward(
+        &mut self,
+        points: &[FeatureMotion],
+        g: &Geometry,
+    ) -> Result<(OpticalVelocity, RejectStats), CoreError> {
+        self.prepare(points, g)?;
+        let v_ref = self.robust_start(points, g)?;
+        self.run(points, g, v_ref)
+    }
+
+    /// Forward (VW): the reference is a predicted camera velocity in C (true
+    /// sign), e.g. the IMU-integrated velocity plus `omega x T1`.
+    pub fn solve_forward(
+        &mut self,
+        points: &[FeatureMotion],
+        g: &Geometry,
+        v_cam_pred: &Vector3<f64>,
+    ) -> Result<(OpticalVelocity, RejectStats), CoreError> {
+        if !v_cam_pred.iter().all(|c| c.is_finite()) {
+            return Err(CoreError::NonFinite {
+                what: "predicted velocity",
+            });
+        }
+        self.prepare(points, g)?;
+        self.run(points, g, *v_cam_pred)
+    }
+
+    fn prepare(&mut self, points: &[FeatureMotion], g: &Geometry) -> Result<(), CoreError> {
+        if points.len() > self.feats.capacity() {
+            return Err(CoreError::Capacity {
+                got: points.len(),
+                capacity: self.feats.capacity(),
+            });
+        }
+        check_geometry(g, &self.cfg.solve)?;
+        let n = g.plane.normal.into_inner();
+        self.feats.clear();
+        self.inliers.clear();
+        self.groups.clear();
+        for p in points {
+            let ok = usable(p, &n, &self.cfg.solve);
+            self.feats.push(Feat {
+                usable: ok,
+                keep: ok,
+                ..Feat::default()
+            });
+            self.inliers.push(false);
+        }
+        Ok(())
+    }
+
+    fn usable_count(&self) -> usize {
+        self.feats.iter().filter(|f| f.usable).count()
+    }
+
+    /// Least median of squares over two-point hypotheses.
+    fn robust_start(
+        &mut self,
+        points: &[FeatureMotion],
+        g: &Geometry,
+    ) -> Result<Vector3<f64>, CoreError> {
+        let n_ok = self.usable_count();
+        let need = self.cfg.solve.min_points.max(2);
+        if n_ok < need {
+            return Err(CoreError::TooFewPoints { got: n_ok, need });
+        }
+        self.order.clear();
+        self.order.extend(
+            self.feats
+                .iter()
+                .enumerate()
+                .filter(|(_, f)| f.usable)
+                .map(|(i, _)| i as u32),
+        );
+        let n = g.plane.normal.into_inner();
+        let w_src = -g.omega_cam;
+        let mut rng = Rng::new(self.cfg.seed);
+        let mut best: Option<(f64, Vector3<f64>)> = None;
+        let m = self.order.len();
+        // Small sets: try every pair instead of sampling.
+        let exhaustive = m * (m - 1) / 2 <= self.cfg.hypotheses;
+        let total = if exhaustive {
+            m * (m - 1) / 2
+        } else {
+            self.cfg.hypotheses
+        };
+        let (mut ei, mut ej) = (0usize, 1usize);
+        for _ in 0..total {
+            let (i, j) = if exhaustive {
+                let pair = (ei, ej);
+                ej += 1;
+                if ej == m {
+                    ei += 1;
+                    ej = ei + 1;
+                }
+                pair
+            } else {
+                let i = rng.below(m);
+                let mut j = rng.below(m - 1);
+                if j >= i {
+                    j += 1;
+                }
+                (i, j)
+            };
+            let (pi, pj) = (
+                &points[self.order[i] as usize],
+                &points[self.order[j] as usize],
+            );
+            let mut acc = LsqAccumulator::new();
+            acc.add_point(pi, &n, g.plane.distance, &w_src);
+            acc.add_point(pj, &n, g.plane.distance, &w_src);
+            let Some(v_src) = acc.solution() else {
+                continue;
+            };
+            let v_cam = -v_src;
+            self.scratch.clear();
+            for &k in &self.order {
+                let p = &points[k as usize];
+                self.scratch
+                    .push(crate::solve::point_misfit(p, &v_cam, g) / p.ray().norm());
+            }
+            let mid = self.scratch.len() / 2;
+            let (_, med, _) = self.scratch.select_nth_unstable_by(mid, f64::total_cmp);
+            let med = *med;
+            if med.is_finite() && best.is_none_or(|(b, _)| med < b) {
+                best = Some((med, v_cam));
+            }
+        }
+        best.map(|(_, v)| v).ok_or(CoreError::Degenerate {
+            sigma_min: 0.0,
+            threshold: self.cfg.solve.min_sigma,
+        })
+    }
+
+    /// Robust flow-noise scale from the scores of the kept points.
+    fn noise_scale(&mut self, floor: f64) -> f64 {
+        if let Some(s) = self.cfg.flow_sigma {
+            return s.max(floor);
+        }
+        self.scratch.clear();
+        self.scratch
+            .extend(self.feats.iter().filter(|f| f.keep).map(|f| f.score));
+        if self.scratch.is_empty() {
+            return floor;
+        }
+        let mid = self.scratch.len() / 2;
+        let (_, med, _) = self.scratch.select_nth_unstable_by(mid, f64::total_cmp);
+        (*med / RAYLEIGH_MEDIAN).max(floor)
+    }
+
+    fn run(
+        &mut self,
+        points: &[FeatureMotion],
+        g: &Geometry,
+        v_ref: Vector3<f64>,
+    ) -> Result<(OpticalVelocity, RejectStats), CoreError> {
+        let n = g.plane.normal.into_inner();
+        let d = g.plane.distance;
+        let w_src = -g.omega_cam;
+        let v_src = -v_ref;
+        let mut stats = RejectStats {
+            input: points.len(),
+            ..RejectStats::default()
+        };
+        stats.unusable = self.feats.iter().filter(|f| !f.usable).count();
+
+        // Per-feature metrics under the reference velocity; typical |b| for the noise floor.
+        let mut b_sum = 0.0;
+        let mut b_cnt = 0usize;
+        for (p, f) in points.iter().zip(self.feats.iter_mut()) {
+            if !f.usable {
+                continue;
+            }
+            let x = p.ray();
+            let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&x);
+            let a = x.cross(&v_src);
+            let b = x.cross(&c);
+            let nx = n.dot(&x);
+            f.score = (a * (nx / d) - b).norm() / x.norm();
+            let (na, nb) = (a.norm(), b.norm());
+            f.distance = if nb > 0.0 {
+                na / nb * nx
+            } else {
+                f64::INFINITY
+            };
+            b_sum += nb / x.norm();
+            b_cnt += 1;
+        }
+        let floor = 1e-9 * (b_sum / b_cnt.max(1) as f64) + 1e-15;
+        let sigma = self.noise_scale(floor);
+        stats.flow_sigma = sigma;
+
+        // Parallelism [3.46] against the predicted angular noise sigma/|b|.
+        for (p, f) in points.iter().zip(self.feats.iter_mut()) {
+            if !f.usable {
+                continue;
+            }
+            let x = p.ray();
+            let xn = x.norm();
+            let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&x);
+            let a = x.cross(&v_src);
+            let b = x.cross(&c);
+            let (na, nb) = (a.norm(), b.norm());
+            let sigma_b = sigma * xn;
+            if na > 0.0 && nb > 0.0 {
+                // atan2 keeps precision near 0 where acos(cos) cannot.
+                let angle = a.cross(&b).norm().atan2(a.dot(&b));
+                let sigma_angle = sigma_b / nb;
+                if angle > self.cfg.angle_sigmas * sigma_angle + 1e-9 {
+                    f.keep = false;
+                    stats.rejected_motion += 1;
+                    continue;
+                }
+            }
+            // Distance [3.47] and its predicted spread (relative error of |b|).
+            f.distance_sigma = if nb > 0.0 {
+                f.distance * sigma_b / nb
+            } else {
+                f64::INFINITY
+            };
+            f.informative = f.distance.is_finite()
+                && f.distance_sigma <= self.cfg.max_relative_distance_sigma * f.distance;
+        }
+
+        self.group_planes(points, d, &mut stats);
+
+        // Refine: least squares on the kept set, MAD-scaled misfit test, repeat.
+        let mut sol = self.solve_kept(points, g)?;
+        for _ in 0..self.cfg.refine_rounds {
+            for (p, f) in points.iter().zip(self.feats.iter_mut()) {
+                if f.usable {
+                    f.score = crate::solve::point_misfit(p, &sol.v_cam, g) / p.ray().norm();
+                }
+            }
+            let s = self.noise_scale(floor);
+            stats.flow_sigma = s;
+            let thr = self.cfg.misfit_sigmas * s;
+            let mut dropped = 0;
+            for f in self.feats.iter_mut().filter(|f| f.keep) {
+                if f.score > thr {
+                    f.keep = false;
+                    dropped += 1;
+                }
+            }
+            if dropped == 0 {
+                break;
+            }
+            stats.rejected_misfit += dropped;
+            sol = self.solve_kept(points, g)?;
+        }
+        for (f, m) in self.feats.iter().zip(self.inliers.iter_mut()) {
+            *m = f.keep;
+        }
+        stats.used = sol.used;
+        stats.groups = self.groups.len();
+        Ok((sol, stats))
+    }
+
+    fn solve_kept(
+        &self,
+        points: &[FeatureMotion],
+        g: &Geometry,
+    ) -> Result<OpticalVelocity, CoreError> {
+        let n = g.plane.normal.into_inner();
+        let w_src = -g.omega_cam;
+        let mut qr = BlockQr::new();
+        let mut used = 0;
+        for (p, f) in points.iter().zip(self.feats.iter()) {
+            if f.keep {
+                qr.add_point(p, &n, g.plane.distance, &w_src);
+                used += 1;
+            }
+        }
+        finish(&qr.finish(), used, g, &self.cfg.solve)
+    }
+
+    /// Sorts the informative distances, cuts at gaps, classifies the
+    /// intervals, keeps the sonar's plane.
+    fn group_planes(&mut self, points: &[FeatureMotion], d_sonar: f64, stats: &mut RejectStats) {
+        self.order.clear();
+        self.order.extend(
+            self.feats
+                .iter()
+                .enumerate()
+                .filter(|(_, f)| f.keep && f.informative)
+                .map(|(i, _)| i as u32),
+        );
+        if self.order.is_empty() {
+            stats.chosen_plane_distance = d_sonar;
+            return;
+        }
+        let feats = &self.feats;
+        self.order.sort_unstable_by(|&a, &b| {
+            feats[a as usize]
+                .distance
+                .total_cmp(&feats[b as usize].distance)
+        });
+        let rel_floor = 1e-7 * d_sonar;
+        let mut start = 0usize;
+        let m = self.order.len();
+        for k in 0..m {
+            let last = k + 1 == m;
+            let cut = last || {
+                let (fa, fb) = (
+                    &feats[self.order[k] as usize],
+                    &feats[self.order[k + 1] as usize],
+                );
+                let gap = fb.distance - fa.distance;
+                gap > self.cfg.gap_sigmas * fa.distance_sigma.max(fb.distance_sigma) + rel_floor
+            };
+            if cut && (self.groups.len() < MAX_GROUPS - 1 || last) {
+                let members = &self.order[start..=k];
+                self.samples.clear();
+                self.samples
+                    .extend(members.iter().map(|&i| feats[i as usize].distance));
+                let predicted = members
+                    .iter()
+                    .map(|&i| feats[i as usize].distance_sigma.powi(2))
+                    .sum::<f64>()
+                    / members.len() as f64;
+                let nearest = members
+                    .iter()
+                    .map(|&i| (points[i as usize].x - self.cfg.sonar_image_point).norm())
+                    .fold(f64::INFINITY, f64::min);
+                let mo = Moments::of(&self.samples);
+                let lo = self.samples[0];
+                let hi = self.samples[self.samples.len() - 1];
+                let class = classify(&mo, lo, hi, predicted, self.cfg.min_group);
+                self.groups.push(PlaneGroup {
+                    lo,
+                    hi,
+                    moments: mo,
+                    predicted_variance: predicted,
+                    class,
+                    nearest_to_sonar: nearest,
+                });
+                start = k + 1;
+            }
+        }
+        // The sonar's plane: among groups large enough, the one nearest to the
+        // sonar's image point; ties (equal nearest) go to the larger group.
+        let chosen = self
+            .groups
+            .iter()
+            .enumerate()
+            .filter(|(_, gr)| gr.moments.n >= self.cfg.min_group)
+            .min_by(|(_, a), (_, b)| {
+                a.nearest_to_sonar
+                    .total_cmp(&b.nearest_to_sonar)
+                    .then(b.moments.n.cmp(&a.moments.n))
+            })
+            .map(|(i, _)| i)
+            .or_else(|| (0..self.groups.len()).max_by_key(|&i| self.groups[i].moments.n));
+        let Some(ci) = chosen else { return };
+        let (lo, hi) = (self.groups[ci].lo, self.groups[ci].hi);
+        stats.chosen_plane_distance = self.groups[ci].moments.mean;
+        for &i in &self.order {
+            let f = &mut self.feats[i as usize];
+            if f.distance < lo || f.distance > hi {
+                f.keep = false;
+                stats.rejected_plane += 1;
+            }
+        }
+    }
+}
+
+/// The moment tests of ch. 3.4 with the corrected [3.49], at about three
+/// standard errors.
+fn classify(m: &Moments, lo: f64, hi: f64, predicted_variance: f64, min_n: usize) -> PlaneClass {
+    if m.n < min_n.max(4) {
+        return PlaneClass::TooFew;
+    }
+    if m.variance > 4.0 * predicted_variance + 1e-18 {
+        return PlaneClass::SeveralGaussians;
+    }
+    if (m.kurtosis - 3.0).abs() > 3.0 * m.kurtosis_se() {
+        return PlaneClass::NoGaussian;
+    }
+    let mid = 0.5 * (lo + hi);
+    let sd = m.variance.sqrt();
+    if m.skewness.abs() > 3.0 * m.skewness_se()
+        || (sd > 0.0 && (m.mean - mid).abs() > 3.0 * sd / (m.n as f64).sqrt() + 0.25 * (hi - lo))
+    {
+        return PlaneClass::GaussianWithTail;
+    }
+    PlaneClass::Gaussian
+}
