@@ -97,7 +97,6 @@ impl MultiLsq {
         }
     }
 
-    #[allow(clippy::needless_range_loop)] // a and R are walked in lockstep
     fn add_row(&mut self, mut a: [f64; 3], mut b: [f64; 6]) {
         for k in 0..3 {
             if a[k] == 0.0 {

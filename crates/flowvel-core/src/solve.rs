@@ -139,7 +139,6 @@ impl LsqAccumulator {
 
     /// Adds one equation `a . v = b`.
     #[inline]
-    #[allow(clippy::needless_range_loop)] // a and R are walked in lockstep
     pub fn add_row(&mut self, mut a: [f64; 3], mut b: f64) {
         for k in 0..3 {
             let ak = a[k];
