@@ -3,9 +3,7 @@
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use flowvel_core::rng::Rng;
 use flowvel_core::solve::image_motion;
-use flowvel_core::{
-    solve_velocity, FeatureMotion, Geometry, Plane, RejectConfig, Rejector, SolveConfig,
-};
+use flowvel_core::{solve_velocity, FeatureMotion, Geometry, Plane, RejectConfig, Rejector, SolveConfig};
 use nalgebra::{Vector2, Vector3};
 
 fn points(n: usize, plane: &Plane, v: &Vector3<f64>, w: &Vector3<f64>) -> Vec<FeatureMotion> {
@@ -13,8 +11,7 @@ fn points(n: usize, plane: &Plane, v: &Vector3<f64>, w: &Vector3<f64>) -> Vec<Fe
     (0..n)
         .map(|_| {
             let x = Vector2::new(rng.range(-0.6, 0.6), rng.range(-0.45, 0.45));
-            let xdot =
-                image_motion(x, v, w, plane) + Vector2::new(rng.gauss(2e-3), rng.gauss(2e-3));
+            let xdot = image_motion(x, v, w, plane) + Vector2::new(rng.gauss(2e-3), rng.gauss(2e-3));
             FeatureMotion { x, xdot }
         })
         .collect()
@@ -24,11 +21,7 @@ fn bench(c: &mut Criterion) {
     let plane = Plane::level(1.0).unwrap();
     let v = Vector3::new(1.0, 1.0, 1.0);
     let w = Vector3::new(1.0, 1.0, 1.0);
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::new(0.02, 0.0, 0.205),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::new(0.02, 0.0, 0.205) };
     let cfg = SolveConfig::default();
     let mut group = c.benchmark_group("solve");
     for n in [30usize, 100, 300] {

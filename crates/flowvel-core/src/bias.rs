@@ -64,9 +64,9 @@ pub struct BiasGrid {
 impl Default for BiasGrid {
     fn default() -> Self {
         Self {
-            sigmas: vec![0.0, 0.01, 0.02, 0.04, 0.06, 0.08, 0.1],
-            centres: vec![-0.3, -0.15, 0.0, 0.15, 0.3],
-            scales: vec![0.25, 0.5, 1.0, 2.0, 3.2],
+            sigmas: vec![0.0, 0.02, 0.04, 0.056, 0.07, 0.1],
+            centres: vec![-0.6, -0.45, -0.3, -0.15, 0.0, 0.15, 0.3, 0.45, 0.6],
+            scales: vec![0.1, 0.15, 0.25, 0.4, 0.6, 0.8, 1.0, 1.4, 2.0, 3.2],
             half: Vector2::new(0.635, 0.465),
             features: 100,
             reps: 300,
@@ -91,10 +91,7 @@ struct MultiLsq {
 
 impl MultiLsq {
     fn new() -> Self {
-        Self {
-            r: Matrix3::zeros(),
-            qtb: SMatrix::zeros(),
-        }
+        Self { r: Matrix3::zeros(), qtb: SMatrix::zeros() }
     }
 
     fn add_row(&mut self, mut a: [f64; 3], mut b: [f64; 6]) {
@@ -140,11 +137,7 @@ pub fn estimate_bias_matrix(
     for _ in 0..reps {
         let mut lsq = MultiLsq::new();
         for _ in 0..features {
-            let x = Vector3::new(
-                centre.x + rng.range(-half.x, half.x),
-                centre.y + rng.range(-half.y, half.y),
-                1.0,
-            );
+            let x = Vector3::new(centre.x + rng.range(-half.x, half.x), centre.y + rng.range(-half.y, half.y), 1.0);
             // d * xdot for each basis motion, true position; with n = e_z, n^T x = 1.
             // Source convention: v = -v_cam, w = -omega; basis u_j = e_j of (v_cam, d omega).
             let mut dxdot = [Vector3::zeros(); 6];
@@ -160,18 +153,10 @@ pub fn estimate_bias_matrix(
             // Observed (noisy) position.
             let xn = Vector3::new(x.x + rng.gauss(sigma), x.y + rng.gauss(sigma), 1.0);
             let nx = xn.z; // n = e_z
-            let rows = [
-                [0.0, -nx, nx * xn.y],
-                [nx, 0.0, -nx * xn.x],
-                [-nx * xn.y, nx * xn.x, 0.0],
-            ];
+            let rows = [[0.0, -nx, nx * xn.y], [nx, 0.0, -nx * xn.x], [-nx * xn.y, nx * xn.x, 0.0]];
             let mut bs = [[0.0f64; 6]; 3];
             for j in 0..6 {
-                let dw_src = if j < 3 {
-                    Vector3::zeros()
-                } else {
-                    -Vector3::ith(j - 3, 1.0)
-                };
+                let dw_src = if j < 3 { Vector3::zeros() } else { -Vector3::ith(j - 3, 1.0) };
                 // d * (xdot - w^ x~) with d w folded into the basis.
                 let c = Vector3::new(dxdot[j].x, dxdot[j].y, 0.0) - dw_src.cross(&xn);
                 let b = xn.cross(&c);
@@ -224,9 +209,7 @@ impl BiasTable {
             for (ix, &cx) in grid.centres.iter().enumerate() {
                 for (iy, &cy) in grid.centres.iter().enumerate() {
                     for (ic, &sc) in grid.scales.iter().enumerate() {
-                        let idx = ((is * grid.centres.len() + ix) * grid.centres.len() + iy)
-                            * grid.scales.len()
-                            + ic;
+                        let idx = ((is * grid.centres.len() + ix) * grid.centres.len() + iy) * grid.scales.len() + ic;
                         let mut rng = Rng::stream(seed, idx as u64);
                         cells.push(estimate_bias_matrix(
                             Vector2::new(cx, cy),
@@ -259,11 +242,7 @@ impl BiasTable {
         let iy = (idx / ns) % nc;
         let ix = (idx / ns / nc) % nc;
         let is = idx / ns / nc / nc;
-        (
-            grid.sigmas[is],
-            Vector2::new(grid.centres[ix], grid.centres[iy]),
-            grid.half * grid.scales[ic],
-        )
+        (grid.sigmas[is], Vector2::new(grid.centres[ix], grid.centres[iy]), grid.half * grid.scales[ic])
     }
 
     pub fn grid(&self) -> &BiasGrid {
@@ -329,14 +308,7 @@ mod tests {
     #[test]
     fn zero_noise_has_zero_bias() {
         let mut rng = Rng::new(1);
-        let m = estimate_bias_matrix(
-            Vector2::zeros(),
-            Vector2::new(0.635, 0.465),
-            0.0,
-            50,
-            5,
-            &mut rng,
-        );
+        let m = estimate_bias_matrix(Vector2::zeros(), Vector2::new(0.635, 0.465), 0.0, 50, 5, &mut rng);
         assert!(m.abs().max() < 1e-10, "{m}");
     }
 
@@ -345,14 +317,7 @@ mod tests {
         // Symmetric spread, n = e_z: v_z is biased by a negative constant
         // times v_z, x by a term in d w_y, y by one in d w_x of opposite sign.
         let mut rng = Rng::new(2);
-        let m = estimate_bias_matrix(
-            Vector2::zeros(),
-            Vector2::new(0.635, 0.465),
-            0.06,
-            100,
-            2000,
-            &mut rng,
-        );
+        let m = estimate_bias_matrix(Vector2::zeros(), Vector2::new(0.635, 0.465), 0.06, 100, 2000, &mut rng);
         assert!(m[(2, 2)] < -2e-3, "v_z bias {m}");
         assert!(m[(0, 4)].signum() == -m[(1, 3)].signum(), "{m}");
         // Off-pattern entries (e.g. v_x from v_y) are small.

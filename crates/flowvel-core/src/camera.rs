@@ -115,10 +115,7 @@ impl Intrinsics {
 
     /// Field of view (width, height) in normalised units: metres seen at 1 m.
     pub fn footprint_at_unit_distance(&self) -> (f64, f64) {
-        (
-            f64::from(self.width) / self.fx,
-            f64::from(self.height) / self.fy,
-        )
+        (f64::from(self.width) / self.fx, f64::from(self.height) / self.fy)
     }
 }
 
@@ -129,20 +126,11 @@ mod tests {
     #[test]
     fn round_trip_with_distortion() {
         let mut k = Intrinsics::pinhole(500.0, 640, 480).unwrap();
-        k.distortion = Some(Distortion {
-            k1: -0.28,
-            k2: 0.09,
-            p1: 0.001,
-            p2: -0.0005,
-            k3: -0.01,
-        });
+        k.distortion = Some(Distortion { k1: -0.28, k2: 0.09, p1: 0.001, p2: -0.0005, k3: -0.01 });
         for &(u, v) in &[(0.0, 0.0), (320.0, 240.0), (639.0, 10.0), (100.5, 470.25)] {
             let n = k.normalise(u, v);
             let back = k.project(n);
-            assert!(
-                (back - Vector2::new(u, v)).norm() < 1e-6,
-                "{u},{v} -> {back:?}"
-            );
+            assert!((back - Vector2::new(u, v)).norm() < 1e-6, "{u},{v} -> {back:?}");
         }
     }
 

@@ -29,12 +29,7 @@ pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
 
 /// Builds the attitude from a raw quaternion (w, x, y, z) as an autopilot sends
 /// it. The source's quaternions arrive unnormalised (ch. 4.1): normalise first.
-pub fn attitude_from_wxyz(
-    w: f64,
-    x: f64,
-    y: f64,
-    z: f64,
-) -> Result<UnitQuaternion<f64>, CoreError> {
+pub fn attitude_from_wxyz(w: f64, x: f64, y: f64, z: f64) -> Result<UnitQuaternion<f64>, CoreError> {
     let q = Quaternion::new(w, x, y, z);
     let norm = q.norm();
     if !norm.is_finite() || norm < 1e-6 {
@@ -45,10 +40,7 @@ pub fn attitude_from_wxyz(
 
 /// Plane normal in C for the level ground: world down seen from the camera,
 /// `n = R_cb R(q)^T e_z` (SPEC section 4, [4.1]-[4.2]), normalised.
-pub fn ground_normal_cam(
-    q_ned_body: &UnitQuaternion<f64>,
-    r_cam_body: &UnitQuaternion<f64>,
-) -> Unit<Vector3<f64>> {
+pub fn ground_normal_cam(q_ned_body: &UnitQuaternion<f64>, r_cam_body: &UnitQuaternion<f64>) -> Unit<Vector3<f64>> {
     let down_body = q_ned_body.inverse_transform_vector(&Vector3::z());
     Unit::new_normalize(r_cam_body.transform_vector(&down_body))
 }
@@ -69,11 +61,7 @@ pub fn body_to_ned(q_ned_body: &UnitQuaternion<f64>, v_body: &Vector3<f64>) -> V
 /// `v_imu = v_cam - omega x T1`, with `T1` the camera origin relative to the
 /// IMU. All three vectors in one frame (rigid body: `v_cam = v_imu + omega x T1`).
 #[inline]
-pub fn imu_velocity(
-    v_cam: &Vector3<f64>,
-    omega: &Vector3<f64>,
-    lever: &Vector3<f64>,
-) -> Vector3<f64> {
+pub fn imu_velocity(v_cam: &Vector3<f64>, omega: &Vector3<f64>, lever: &Vector3<f64>) -> Vector3<f64> {
     v_cam - omega.cross(lever)
 }
 
@@ -95,10 +83,7 @@ impl CameraMount {
         // Columns: camera axes expressed in body: x_c = +y_b, y_c = -x_b, z_c = +z_b.
         let m = Matrix3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
         let r = nalgebra::Rotation3::from_matrix_unchecked(m);
-        Self {
-            r_cam_body: UnitQuaternion::from_rotation_matrix(&r),
-            lever_body,
-        }
+        Self { r_cam_body: UnitQuaternion::from_rotation_matrix(&r), lever_body }
     }
 
     /// The lever arm T1 expressed in camera axes.
@@ -162,8 +147,6 @@ mod tests {
         assert!((fwd_cam - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12);
         assert!((m.lever_cam() - Vector3::new(0.0, -0.02, 0.205)).norm() < 1e-12);
         let v = Vector3::new(0.1, 0.2, 0.3);
-        assert!(
-            (cam_to_body(&m.r_cam_body, &m.r_cam_body.transform_vector(&v)) - v).norm() < 1e-12
-        );
+        assert!((cam_to_body(&m.r_cam_body, &m.r_cam_body.transform_vector(&v)) - v).norm() < 1e-12);
     }
 }

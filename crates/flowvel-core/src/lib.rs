@@ -18,10 +18,8 @@ pub mod solve;
 pub use camera::{Distortion, Intrinsics};
 pub use frames::{skew, CameraMount};
 pub use plane::{Plane, SonarMount};
-pub use reject::{PlaneClass, PlaneGroup, RejectConfig, RejectStats, Rejector};
-pub use solve::{
-    solve_velocity, solve_velocity_masked, FeatureMotion, Geometry, OpticalVelocity, SolveConfig,
-};
+pub use reject::{feature_metrics, FeatureMetrics, PlaneClass, PlaneGroup, RejectConfig, RejectStats, Rejector};
+pub use solve::{solve_velocity, solve_velocity_masked, FeatureMotion, Geometry, OpticalVelocity, SolveConfig};
 
 /// Typed errors of the method. A caller decides per variant whether to skip
 /// the frame or degrade; none of them is a reason to stop the loop.

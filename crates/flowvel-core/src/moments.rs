@@ -35,18 +35,8 @@ impl Moments {
         m2 /= nf;
         m3 /= nf;
         m4 /= nf;
-        let (skewness, kurtosis) = if m2 > 0.0 {
-            (m3 / m2.powf(1.5), m4 / (m2 * m2))
-        } else {
-            (0.0, 3.0)
-        };
-        Self {
-            n,
-            mean,
-            variance: m2,
-            skewness,
-            kurtosis,
-        }
+        let (skewness, kurtosis) = if m2 > 0.0 { (m3 / m2.powf(1.5), m4 / (m2 * m2)) } else { (0.0, 3.0) };
+        Self { n, mean, variance: m2, skewness, kurtosis }
     }
 
     /// Standard error of the skewness of a Gaussian sample of this size.

@@ -19,17 +19,12 @@ impl Plane {
     pub fn new(normal: Vector3<f64>, distance: f64) -> Result<Self, CoreError> {
         let norm = normal.norm();
         if !norm.is_finite() || norm < 1e-9 {
-            return Err(CoreError::NonFinite {
-                what: "plane normal",
-            });
+            return Err(CoreError::NonFinite { what: "plane normal" });
         }
         if !distance.is_finite() || distance <= 0.0 {
             return Err(CoreError::BadDistance { distance });
         }
-        Ok(Self {
-            normal: Unit::new_unchecked(normal / norm),
-            distance,
-        })
+        Ok(Self { normal: Unit::new_unchecked(normal / norm), distance })
     }
 
     /// Level ground straight below at distance `d`.
@@ -60,11 +55,7 @@ pub struct SonarMount {
 impl SonarMount {
     /// A sonar beside the camera looking along the optical axis.
     pub fn along_optical_axis(offset_cam: Vector3<f64>, cone_half_angle: f64) -> Self {
-        Self {
-            axis_cam: Vector3::z_axis(),
-            offset_cam,
-            cone_half_angle,
-        }
+        Self { axis_cam: Vector3::z_axis(), offset_cam, cone_half_angle }
     }
 
     /// Camera-plane distance from a sonar range and the plane normal in C.
@@ -73,20 +64,13 @@ impl SonarMount {
     /// cone: the nearest echo lies on the cone edge closest to the normal, so
     /// `d_dist = d_meas cos(max(alpha - cone, 0))`. Then move from the sonar to
     /// the camera along n: `d = d_dist + T2^T n` (the corrected [4.4]).
-    pub fn camera_distance(
-        &self,
-        range_m: f64,
-        normal: &Unit<Vector3<f64>>,
-    ) -> Result<f64, CoreError> {
+    pub fn camera_distance(&self, range_m: f64, normal: &Unit<Vector3<f64>>) -> Result<f64, CoreError> {
         if !range_m.is_finite() || range_m <= 0.0 {
             return Err(CoreError::BadDistance { distance: range_m });
         }
         let cos_alpha = self.axis_cam.dot(normal).clamp(-1.0, 1.0);
         if cos_alpha <= 0.0 {
-            return Err(CoreError::TiltTooLarge {
-                tilt_deg: cos_alpha.acos().to_degrees(),
-                limit_deg: 90.0,
-            });
+            return Err(CoreError::TiltTooLarge { tilt_deg: cos_alpha.acos().to_degrees(), limit_deg: 90.0 });
         }
         let alpha = cos_alpha.acos();
         let d_dist = range_m * (alpha - self.cone_half_angle).max(0.0).cos();
@@ -138,9 +122,7 @@ mod tests {
         // Outside, only the excess tilt counts.
         let b = 25f64.to_radians();
         let n = Unit::new_normalize(Vector3::new(b.sin(), 0.0, b.cos()));
-        assert!(
-            (s.camera_distance(1.5, &n).unwrap() - 1.5 * 10f64.to_radians().cos()).abs() < 1e-12
-        );
+        assert!((s.camera_distance(1.5, &n).unwrap() - 1.5 * 10f64.to_radians().cos()).abs() < 1e-12);
     }
 
     #[test]

@@ -23,20 +23,51 @@
 //!
 //! All buffers are sized at construction: no allocation per call.
 
-use nalgebra::{Vector2, Vector3};
+use nalgebra::Vector3;
 
 use crate::moments::Moments;
 use crate::rng::Rng;
 use crate::solve::{
-    check_geometry, finish, usable, BlockQr, FeatureMotion, Geometry, LsqAccumulator,
-    OpticalVelocity, SolveConfig,
+    check_geometry, finish, usable, BlockQr, FeatureMotion, Geometry, LsqAccumulator, OpticalVelocity, SolveConfig,
 };
 use crate::CoreError;
 
-/// Median of |e| for a 2-D isotropic Gaussian of unit sigma: sqrt(2 ln 2).
-const RAYLEIGH_MEDIAN: f64 = 1.177_410_022_515_474_6;
 /// Most plane groups kept per call.
 const MAX_GROUPS: usize = 32;
+
+/// The table 5.2 metrics of one feature against a reference camera velocity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureMetrics {
+    /// Angle between `a_i` and `b_i`, radians (0 for a static point) [3.46].
+    pub angle: f64,
+    /// Per-feature plane distance [3.47], m.
+    pub distance: f64,
+    /// `|a_i (n^T x_i)/d - b_i| / |x_i|`, flow units (1/s): [3.44] scaled.
+    pub misfit: f64,
+    /// `|b_i| / |x_i|`: how much the point moved, de-rotated (1/s).
+    pub flow: f64,
+}
+
+/// Computes [3.44], [3.46], [3.47] for one point. `v_cam_ref` is the
+/// reference camera velocity in C, true sign.
+#[inline]
+pub fn feature_metrics(p: &FeatureMotion, v_cam_ref: &Vector3<f64>, g: &Geometry) -> FeatureMetrics {
+    let n = g.plane.normal.into_inner();
+    let x = p.ray();
+    let xn = x.norm();
+    let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) + g.omega_cam.cross(&x);
+    let a = x.cross(&(-v_cam_ref));
+    let b = x.cross(&c);
+    let nx = n.dot(&x);
+    let (na, nb) = (a.norm(), b.norm());
+    FeatureMetrics {
+        // atan2 keeps precision near 0 where acos(cos) cannot.
+        angle: a.cross(&b).norm().atan2(a.dot(&b)),
+        distance: if nb > 0.0 { na / nb * nx } else { f64::INFINITY },
+        misfit: (a * (nx / g.plane.distance) - b).norm() / xn,
+        flow: nb / xn,
+    }
+}
 
 /// Settings of the rejection. `Default` is what the CLI and the loop use.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,11 +89,12 @@ pub struct RejectConfig {
     pub min_group: usize,
     /// Two-point hypotheses of the robust start.
     pub hypotheses: usize,
+    /// Quantile of the misfits the robust start minimises: 0.5 is least
+    /// median of squares (breaks down at 50 % outliers); lower values
+    /// tolerate more outliers when the good points still agree best.
+    pub robust_quantile: f64,
     /// Refinement rounds of solve + misfit test.
     pub refine_rounds: usize,
-    /// Image point (normalised) where the sonar beam meets the ground; the
-    /// group holding the point nearest to it is the sonar's plane.
-    pub sonar_image_point: Vector2<f64>,
     /// Seed of the hypothesis sampler (reseeded per call: same input, same answer).
     pub seed: u64,
 }
@@ -78,8 +110,8 @@ impl Default for RejectConfig {
             max_relative_distance_sigma: 0.25,
             min_group: 4,
             hypotheses: 96,
+            robust_quantile: 0.5,
             refine_rounds: 3,
-            sonar_image_point: Vector2::zeros(),
             seed: 0x5EED_F10E,
         }
     }
@@ -109,8 +141,6 @@ pub struct PlaneGroup {
     /// Mean predicted variance of the member distances (the error model).
     pub predicted_variance: f64,
     pub class: PlaneClass,
-    /// Smallest image distance of a member to the sonar's image point.
-    pub nearest_to_sonar: f64,
 }
 
 /// What the rejection did, counted.
@@ -149,6 +179,8 @@ struct Feat {
     score: f64,
     distance: f64,
     distance_sigma: f64,
+    angle: f64,
+    flow: f64,
 }
 
 /// The rejection workspace: buffers for up to `capacity` points.
@@ -214,9 +246,7 @@ impl Rejector {
         v_cam_pred: &Vector3<f64>,
     ) -> Result<(OpticalVelocity, RejectStats), CoreError> {
         if !v_cam_pred.iter().all(|c| c.is_finite()) {
-            return Err(CoreError::NonFinite {
-                what: "predicted velocity",
-            });
+            return Err(CoreError::NonFinite { what: "predicted velocity" });
         }
         self.prepare(points, g)?;
         self.run(points, g, *v_cam_pred)
@@ -224,10 +254,7 @@ impl Rejector {
 
     fn prepare(&mut self, points: &[FeatureMotion], g: &Geometry) -> Result<(), CoreError> {
         if points.len() > self.feats.capacity() {
-            return Err(CoreError::Capacity {
-                got: points.len(),
-                capacity: self.feats.capacity(),
-            });
+            return Err(CoreError::Capacity { got: points.len(), capacity: self.feats.capacity() });
         }
         check_geometry(g, &self.cfg.solve)?;
         let n = g.plane.normal.into_inner();
@@ -236,11 +263,7 @@ impl Rejector {
         self.groups.clear();
         for p in points {
             let ok = usable(p, &n, &self.cfg.solve);
-            self.feats.push(Feat {
-                usable: ok,
-                keep: ok,
-                ..Feat::default()
-            });
+            self.feats.push(Feat { usable: ok, keep: ok, ..Feat::default() });
             self.inliers.push(false);
         }
         Ok(())
@@ -251,24 +274,14 @@ impl Rejector {
     }
 
     /// Least median of squares over two-point hypotheses.
-    fn robust_start(
-        &mut self,
-        points: &[FeatureMotion],
-        g: &Geometry,
-    ) -> Result<Vector3<f64>, CoreError> {
+    fn robust_start(&mut self, points: &[FeatureMotion], g: &Geometry) -> Result<Vector3<f64>, CoreError> {
         let n_ok = self.usable_count();
         let need = self.cfg.solve.min_points.max(2);
         if n_ok < need {
             return Err(CoreError::TooFewPoints { got: n_ok, need });
         }
         self.order.clear();
-        self.order.extend(
-            self.feats
-                .iter()
-                .enumerate()
-                .filter(|(_, f)| f.usable)
-                .map(|(i, _)| i as u32),
-        );
+        self.order.extend(self.feats.iter().enumerate().filter(|(_, f)| f.usable).map(|(i, _)| i as u32));
         let n = g.plane.normal.into_inner();
         let w_src = -g.omega_cam;
         let mut rng = Rng::new(self.cfg.seed);
@@ -276,11 +289,7 @@ impl Rejector {
         let m = self.order.len();
         // Small sets: try every pair instead of sampling.
         let exhaustive = m * (m - 1) / 2 <= self.cfg.hypotheses;
-        let total = if exhaustive {
-            m * (m - 1) / 2
-        } else {
-            self.cfg.hypotheses
-        };
+        let total = if exhaustive { m * (m - 1) / 2 } else { self.cfg.hypotheses };
         let (mut ei, mut ej) = (0usize, 1usize);
         for _ in 0..total {
             let (i, j) = if exhaustive {
@@ -299,10 +308,7 @@ impl Rejector {
                 }
                 (i, j)
             };
-            let (pi, pj) = (
-                &points[self.order[i] as usize],
-                &points[self.order[j] as usize],
-            );
+            let (pi, pj) = (&points[self.order[i] as usize], &points[self.order[j] as usize]);
             let mut acc = LsqAccumulator::new();
             acc.add_point(pi, &n, g.plane.distance, &w_src);
             acc.add_point(pj, &n, g.plane.distance, &w_src);
@@ -313,36 +319,35 @@ impl Rejector {
             self.scratch.clear();
             for &k in &self.order {
                 let p = &points[k as usize];
-                self.scratch
-                    .push(crate::solve::point_misfit(p, &v_cam, g) / p.ray().norm());
+                self.scratch.push(feature_metrics(p, &v_cam, g).misfit);
             }
-            let mid = self.scratch.len() / 2;
-            let (_, med, _) = self.scratch.select_nth_unstable_by(mid, f64::total_cmp);
+            let q = self.cfg.robust_quantile.clamp(0.01, 0.99);
+            let k = ((self.scratch.len() as f64 * q) as usize).min(self.scratch.len() - 1);
+            let (_, med, _) = self.scratch.select_nth_unstable_by(k, f64::total_cmp);
             let med = *med;
             if med.is_finite() && best.is_none_or(|(b, _)| med < b) {
                 best = Some((med, v_cam));
             }
         }
-        best.map(|(_, v)| v).ok_or(CoreError::Degenerate {
-            sigma_min: 0.0,
-            threshold: self.cfg.solve.min_sigma,
-        })
+        best.map(|(_, v)| v).ok_or(CoreError::Degenerate { sigma_min: 0.0, threshold: self.cfg.solve.min_sigma })
     }
 
-    /// Robust flow-noise scale from the scores of the kept points.
+    /// Robust flow-noise scale from the scores of the kept points: the
+    /// `robust_quantile` quantile of a 2-D Gaussian's |e| is
+    /// `sigma sqrt(-2 ln(1 - q))` (the median, q = 0.5: 1.1774 sigma).
     fn noise_scale(&mut self, floor: f64) -> f64 {
         if let Some(s) = self.cfg.flow_sigma {
             return s.max(floor);
         }
         self.scratch.clear();
-        self.scratch
-            .extend(self.feats.iter().filter(|f| f.keep).map(|f| f.score));
+        self.scratch.extend(self.feats.iter().filter(|f| f.keep).map(|f| f.score));
         if self.scratch.is_empty() {
             return floor;
         }
-        let mid = self.scratch.len() / 2;
-        let (_, med, _) = self.scratch.select_nth_unstable_by(mid, f64::total_cmp);
-        (*med / RAYLEIGH_MEDIAN).max(floor)
+        let q = self.cfg.robust_quantile.clamp(0.01, 0.99);
+        let k = ((self.scratch.len() as f64 * q) as usize).min(self.scratch.len() - 1);
+        let (_, v, _) = self.scratch.select_nth_unstable_by(k, f64::total_cmp);
+        (*v / (-2.0 * (1.0 - q).ln()).sqrt()).max(floor)
     }
 
     fn run(
@@ -351,14 +356,8 @@ impl Rejector {
         g: &Geometry,
         v_ref: Vector3<f64>,
     ) -> Result<(OpticalVelocity, RejectStats), CoreError> {
-        let n = g.plane.normal.into_inner();
         let d = g.plane.distance;
-        let w_src = -g.omega_cam;
-        let v_src = -v_ref;
-        let mut stats = RejectStats {
-            input: points.len(),
-            ..RejectStats::default()
-        };
+        let mut stats = RejectStats { input: points.len(), ..RejectStats::default() };
         stats.unusable = self.feats.iter().filter(|f| !f.usable).count();
 
         // Per-feature metrics under the reference velocity; typical |b| for the noise floor.
@@ -368,65 +367,39 @@ impl Rejector {
             if !f.usable {
                 continue;
             }
-            let x = p.ray();
-            let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&x);
-            let a = x.cross(&v_src);
-            let b = x.cross(&c);
-            let nx = n.dot(&x);
-            f.score = (a * (nx / d) - b).norm() / x.norm();
-            let (na, nb) = (a.norm(), b.norm());
-            f.distance = if nb > 0.0 {
-                na / nb * nx
-            } else {
-                f64::INFINITY
-            };
-            b_sum += nb / x.norm();
+            let m = feature_metrics(p, &v_ref, g);
+            f.score = m.misfit;
+            f.distance = m.distance;
+            f.angle = m.angle;
+            f.flow = m.flow;
+            b_sum += m.flow;
             b_cnt += 1;
         }
         let floor = 1e-9 * (b_sum / b_cnt.max(1) as f64) + 1e-15;
         let sigma = self.noise_scale(floor);
         stats.flow_sigma = sigma;
 
-        // Parallelism [3.46] against the predicted angular noise sigma/|b|.
-        for (p, f) in points.iter().zip(self.feats.iter_mut()) {
-            if !f.usable {
+        // Parallelism [3.46] against the predicted angular noise sigma/|b|,
+        // then the distance [3.47] and its predicted spread (relative error of |b|).
+        for f in self.feats.iter_mut().filter(|f| f.usable) {
+            if f.flow > 0.0 && f.angle > self.cfg.angle_sigmas * sigma / f.flow + 1e-9 {
+                f.keep = false;
+                stats.rejected_motion += 1;
                 continue;
             }
-            let x = p.ray();
-            let xn = x.norm();
-            let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&x);
-            let a = x.cross(&v_src);
-            let b = x.cross(&c);
-            let (na, nb) = (a.norm(), b.norm());
-            let sigma_b = sigma * xn;
-            if na > 0.0 && nb > 0.0 {
-                // atan2 keeps precision near 0 where acos(cos) cannot.
-                let angle = a.cross(&b).norm().atan2(a.dot(&b));
-                let sigma_angle = sigma_b / nb;
-                if angle > self.cfg.angle_sigmas * sigma_angle + 1e-9 {
-                    f.keep = false;
-                    stats.rejected_motion += 1;
-                    continue;
-                }
-            }
-            // Distance [3.47] and its predicted spread (relative error of |b|).
-            f.distance_sigma = if nb > 0.0 {
-                f.distance * sigma_b / nb
-            } else {
-                f64::INFINITY
-            };
-            f.informative = f.distance.is_finite()
-                && f.distance_sigma <= self.cfg.max_relative_distance_sigma * f.distance;
+            f.distance_sigma = if f.flow > 0.0 { f.distance * sigma / f.flow } else { f64::INFINITY };
+            f.informative =
+                f.distance.is_finite() && f.distance_sigma <= self.cfg.max_relative_distance_sigma * f.distance;
         }
 
-        self.group_planes(points, d, &mut stats);
+        self.group_planes(d, &mut stats);
 
         // Refine: least squares on the kept set, MAD-scaled misfit test, repeat.
         let mut sol = self.solve_kept(points, g)?;
         for _ in 0..self.cfg.refine_rounds {
             for (p, f) in points.iter().zip(self.feats.iter_mut()) {
                 if f.usable {
-                    f.score = crate::solve::point_misfit(p, &sol.v_cam, g) / p.ray().norm();
+                    f.score = feature_metrics(p, &sol.v_cam, g).misfit;
                 }
             }
             let s = self.noise_scale(floor);
@@ -453,11 +426,7 @@ impl Rejector {
         Ok((sol, stats))
     }
 
-    fn solve_kept(
-        &self,
-        points: &[FeatureMotion],
-        g: &Geometry,
-    ) -> Result<OpticalVelocity, CoreError> {
+    fn solve_kept(&self, points: &[FeatureMotion], g: &Geometry) -> Result<OpticalVelocity, CoreError> {
         let n = g.plane.normal.into_inner();
         let w_src = -g.omega_cam;
         let mut qr = BlockQr::new();
@@ -473,78 +442,52 @@ impl Rejector {
 
     /// Sorts the informative distances, cuts at gaps, classifies the
     /// intervals, keeps the sonar's plane.
-    fn group_planes(&mut self, points: &[FeatureMotion], d_sonar: f64, stats: &mut RejectStats) {
+    fn group_planes(&mut self, d_sonar: f64, stats: &mut RejectStats) {
         self.order.clear();
-        self.order.extend(
-            self.feats
-                .iter()
-                .enumerate()
-                .filter(|(_, f)| f.keep && f.informative)
-                .map(|(i, _)| i as u32),
-        );
+        self.order
+            .extend(self.feats.iter().enumerate().filter(|(_, f)| f.keep && f.informative).map(|(i, _)| i as u32));
         if self.order.is_empty() {
             stats.chosen_plane_distance = d_sonar;
             return;
         }
         let feats = &self.feats;
-        self.order.sort_unstable_by(|&a, &b| {
-            feats[a as usize]
-                .distance
-                .total_cmp(&feats[b as usize].distance)
-        });
+        self.order.sort_unstable_by(|&a, &b| feats[a as usize].distance.total_cmp(&feats[b as usize].distance));
         let rel_floor = 1e-7 * d_sonar;
         let mut start = 0usize;
         let m = self.order.len();
         for k in 0..m {
             let last = k + 1 == m;
             let cut = last || {
-                let (fa, fb) = (
-                    &feats[self.order[k] as usize],
-                    &feats[self.order[k + 1] as usize],
-                );
+                let (fa, fb) = (&feats[self.order[k] as usize], &feats[self.order[k + 1] as usize]);
                 let gap = fb.distance - fa.distance;
                 gap > self.cfg.gap_sigmas * fa.distance_sigma.max(fb.distance_sigma) + rel_floor
             };
             if cut && (self.groups.len() < MAX_GROUPS - 1 || last) {
                 let members = &self.order[start..=k];
                 self.samples.clear();
-                self.samples
-                    .extend(members.iter().map(|&i| feats[i as usize].distance));
-                let predicted = members
-                    .iter()
-                    .map(|&i| feats[i as usize].distance_sigma.powi(2))
-                    .sum::<f64>()
+                self.samples.extend(members.iter().map(|&i| feats[i as usize].distance));
+                let predicted = members.iter().map(|&i| feats[i as usize].distance_sigma.powi(2)).sum::<f64>()
                     / members.len() as f64;
-                let nearest = members
-                    .iter()
-                    .map(|&i| (points[i as usize].x - self.cfg.sonar_image_point).norm())
-                    .fold(f64::INFINITY, f64::min);
                 let mo = Moments::of(&self.samples);
                 let lo = self.samples[0];
                 let hi = self.samples[self.samples.len() - 1];
                 let class = classify(&mo, lo, hi, predicted, self.cfg.min_group);
-                self.groups.push(PlaneGroup {
-                    lo,
-                    hi,
-                    moments: mo,
-                    predicted_variance: predicted,
-                    class,
-                    nearest_to_sonar: nearest,
-                });
+                self.groups.push(PlaneGroup { lo, hi, moments: mo, predicted_variance: predicted, class });
                 start = k + 1;
             }
         }
-        // The sonar's plane: among groups large enough, the one nearest to the
-        // sonar's image point; ties (equal nearest) go to the larger group.
+        // The sonar's plane: among groups holding at least a tenth of the
+        // informative points, the one whose distance agrees best with the
+        // sonar's (the reference velocity fixes the scale: the IMU's in VW,
+        // the robust start's, solved with the sonar distance, in RW).
+        let min_n = self.cfg.min_group.max(m.div_ceil(10));
         let chosen = self
             .groups
             .iter()
             .enumerate()
-            .filter(|(_, gr)| gr.moments.n >= self.cfg.min_group)
+            .filter(|(_, gr)| gr.moments.n >= min_n)
             .min_by(|(_, a), (_, b)| {
-                a.nearest_to_sonar
-                    .total_cmp(&b.nearest_to_sonar)
-                    .then(b.moments.n.cmp(&a.moments.n))
+                (a.moments.mean / d_sonar).ln().abs().total_cmp(&(b.moments.mean / d_sonar).ln().abs())
             })
             .map(|(i, _)| i)
             .or_else(|| (0..self.groups.len()).max_by_key(|&i| self.groups[i].moments.n));

@@ -29,10 +29,7 @@ pub struct FeatureMotion {
 
 impl FeatureMotion {
     pub fn new(x: f64, y: f64, dx: f64, dy: f64) -> Self {
-        Self {
-            x: Vector2::new(x, y),
-            xdot: Vector2::new(dx, dy),
-        }
+        Self { x: Vector2::new(x, y), xdot: Vector2::new(dx, dy) }
     }
 
     /// The homogeneous point (x, y, 1).
@@ -43,10 +40,7 @@ impl FeatureMotion {
 
     #[inline]
     pub fn is_finite(&self) -> bool {
-        self.x.x.is_finite()
-            && self.x.y.is_finite()
-            && self.xdot.x.is_finite()
-            && self.xdot.y.is_finite()
+        self.x.x.is_finite() && self.x.y.is_finite() && self.xdot.x.is_finite() && self.xdot.y.is_finite()
     }
 }
 
@@ -80,12 +74,7 @@ pub struct SolveConfig {
 
 impl Default for SolveConfig {
     fn default() -> Self {
-        Self {
-            min_points: 3,
-            min_sigma: 1e-6,
-            max_tilt: 60f64.to_radians(),
-            min_ray_dot: 1e-3,
-        }
+        Self { min_points: 3, min_sigma: 1e-6, max_tilt: 60f64.to_radians(), min_ray_dot: 1e-3 }
     }
 }
 
@@ -129,12 +118,7 @@ impl Default for LsqAccumulator {
 
 impl LsqAccumulator {
     pub const fn new() -> Self {
-        Self {
-            r: [[0.0; 3]; 3],
-            qtb: [0.0; 3],
-            res2: 0.0,
-            rows: 0,
-        }
+        Self { r: [[0.0; 3]; 3], qtb: [0.0; 3], res2: 0.0, rows: 0 }
     }
 
     /// Adds one equation `a . v = b`.
@@ -195,9 +179,7 @@ impl LsqAccumulator {
     /// The triangle R as a matrix.
     pub fn r_matrix(&self) -> Matrix3<f64> {
         let r = &self.r;
-        Matrix3::new(
-            r[0][0], r[0][1], r[0][2], 0.0, r[1][1], r[1][2], 0.0, 0.0, r[2][2],
-        )
+        Matrix3::new(r[0][0], r[0][1], r[0][2], 0.0, r[1][1], r[1][2], 0.0, 0.0, r[2][2])
     }
 
     /// `|B - A v|^2` at the least-squares solution.
@@ -242,11 +224,7 @@ impl Default for BlockQr {
 
 impl BlockQr {
     pub const fn new() -> Self {
-        Self {
-            cols: [[0.0; BLOCK_ROWS]; 4],
-            rows: 0,
-            acc: LsqAccumulator::new(),
-        }
+        Self { cols: [[0.0; BLOCK_ROWS]; 4], rows: 0, acc: LsqAccumulator::new() }
     }
 
     #[inline]
@@ -323,29 +301,20 @@ impl BlockQr {
 /// Checks the geometry once per solve.
 pub(crate) fn check_geometry(g: &Geometry, cfg: &SolveConfig) -> Result<(), CoreError> {
     if !g.omega_cam.iter().all(|c| c.is_finite()) {
-        return Err(CoreError::NonFinite {
-            what: "angular rate",
-        });
+        return Err(CoreError::NonFinite { what: "angular rate" });
     }
     if !g.lever_cam.iter().all(|c| c.is_finite()) {
         return Err(CoreError::NonFinite { what: "lever arm" });
     }
     if !g.plane.normal.iter().all(|c| c.is_finite()) {
-        return Err(CoreError::NonFinite {
-            what: "plane normal",
-        });
+        return Err(CoreError::NonFinite { what: "plane normal" });
     }
     if !g.plane.distance.is_finite() || g.plane.distance <= 0.0 {
-        return Err(CoreError::BadDistance {
-            distance: g.plane.distance,
-        });
+        return Err(CoreError::BadDistance { distance: g.plane.distance });
     }
     let tilt = g.plane.tilt();
     if tilt > cfg.max_tilt {
-        return Err(CoreError::TiltTooLarge {
-            tilt_deg: tilt.to_degrees(),
-            limit_deg: cfg.max_tilt.to_degrees(),
-        });
+        return Err(CoreError::TiltTooLarge { tilt_deg: tilt.to_degrees(), limit_deg: cfg.max_tilt.to_degrees() });
     }
     Ok(())
 }
@@ -357,11 +326,7 @@ pub(crate) fn usable(p: &FeatureMotion, n: &Vector3<f64>, cfg: &SolveConfig) -> 
 }
 
 /// Solves [3.17] over all usable points. See [`solve_velocity_masked`].
-pub fn solve_velocity(
-    points: &[FeatureMotion],
-    g: &Geometry,
-    cfg: &SolveConfig,
-) -> Result<OpticalVelocity, CoreError> {
+pub fn solve_velocity(points: &[FeatureMotion], g: &Geometry, cfg: &SolveConfig) -> Result<OpticalVelocity, CoreError> {
     solve_velocity_masked(points, None, g, cfg)
 }
 
@@ -402,80 +367,35 @@ pub(crate) fn finish(
     cfg: &SolveConfig,
 ) -> Result<OpticalVelocity, CoreError> {
     if used < cfg.min_points.max(2) {
-        return Err(CoreError::TooFewPoints {
-            got: used,
-            need: cfg.min_points.max(2),
-        });
+        return Err(CoreError::TooFewPoints { got: used, need: cfg.min_points.max(2) });
     }
     let r = acc.r_matrix();
     let sv = r.singular_values();
     let sigma_min = sv.min();
     if !sigma_min.is_finite() || sigma_min < cfg.min_sigma {
-        return Err(CoreError::Degenerate {
-            sigma_min,
-            threshold: cfg.min_sigma,
-        });
+        return Err(CoreError::Degenerate { sigma_min, threshold: cfg.min_sigma });
     }
-    let v_src = acc.solution().ok_or(CoreError::Degenerate {
-        sigma_min,
-        threshold: cfg.min_sigma,
-    })?;
+    let v_src = acc.solution().ok_or(CoreError::Degenerate { sigma_min, threshold: cfg.min_sigma })?;
     let v_cam = -v_src;
     let res2 = acc.residual_squared().max(0.0);
     let residual_norm = res2.sqrt();
     let dof = (3 * used).saturating_sub(3).max(1) as f64;
-    let r_inv = r.try_inverse().ok_or(CoreError::Degenerate {
-        sigma_min,
-        threshold: cfg.min_sigma,
-    })?;
+    let r_inv = r.try_inverse().ok_or(CoreError::Degenerate { sigma_min, threshold: cfg.min_sigma })?;
     // Covariance of v_src equals that of v_cam (the sign flips twice).
     let cov = r_inv * r_inv.transpose() * (res2 / dof);
     let v_imu = imu_velocity(&v_cam, &g.omega_cam, &g.lever_cam);
-    let out = OpticalVelocity {
-        v_cam,
-        v_imu,
-        sigma_min,
-        residual_norm,
-        bound: residual_norm / sigma_min,
-        cov,
-        used,
-    };
-    if !(out
-        .v_cam
-        .iter()
-        .chain(out.v_imu.iter())
-        .all(|c| c.is_finite())
-        && out.cov.iter().all(|c| c.is_finite()))
-    {
+    let out = OpticalVelocity { v_cam, v_imu, sigma_min, residual_norm, bound: residual_norm / sigma_min, cov, used };
+    if !(out.v_cam.iter().chain(out.v_imu.iter()).all(|c| c.is_finite()) && out.cov.iter().all(|c| c.is_finite())) {
         return Err(CoreError::NonFinite { what: "solution" });
     }
     Ok(out)
-}
-
-/// Per-point residual `A_i v - B_i` scaled by `1/d`, in flow units (1/s):
-/// zero for a static point of the plane under the true velocity. Its norm is
-/// the noise-comparable misfit used by the robust stages.
-#[inline]
-pub fn point_misfit(p: &FeatureMotion, v_cam: &Vector3<f64>, g: &Geometry) -> f64 {
-    let n = g.plane.normal.into_inner();
-    let x = p.ray();
-    let v_src = -v_cam;
-    let w_src = -g.omega_cam;
-    let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&x);
-    let lhs = x.cross(&v_src) * (n.dot(&x) / g.plane.distance);
-    (lhs - x.cross(&c)).norm()
 }
 
 /// The forward model [8.4]: the image motion of a static point of the plane
 /// under the camera's motion (true-sign `v_cam`, `omega_cam`), with
 /// `v = -v_cam`, `w = -omega_cam`:
 /// `xdot = (v - (e_z^T v) x)(n^T x)/d + w^ x - (e_z^T (w^ x)) x`.
-pub fn image_motion(
-    x: Vector2<f64>,
-    v_cam: &Vector3<f64>,
-    omega_cam: &Vector3<f64>,
-    plane: &Plane,
-) -> Vector2<f64> {
+pub fn image_motion(x: Vector2<f64>, v_cam: &Vector3<f64>, omega_cam: &Vector3<f64>, plane: &Plane) -> Vector2<f64> {
     let xr = Vector3::new(x.x, x.y, 1.0);
     let v = -v_cam;
     let w = -omega_cam;

@@ -49,20 +49,13 @@ fn steady_state_allocates_nothing() {
             p
         })
         .collect();
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::new(0.0, 0.0, 0.2),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::new(0.0, 0.0, 0.2) };
     let mut rej = Rejector::new(200, RejectConfig::default());
     rej.solve_backward(&frames[0], &g).unwrap();
     let before = ALLOCS.load(Ordering::SeqCst);
     let mut acc = 0.0;
     for f in &frames {
-        acc += solve_velocity(f, &g, &SolveConfig::default())
-            .unwrap()
-            .v_cam
-            .x;
+        acc += solve_velocity(f, &g, &SolveConfig::default()).unwrap().v_cam.x;
         acc += rej.solve_backward(f, &g).unwrap().0.v_cam.x;
         acc += rej.solve_forward(f, &g, &v).unwrap().0.v_cam.x;
     }

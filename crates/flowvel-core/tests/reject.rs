@@ -4,8 +4,7 @@ mod common;
 use common::*;
 use flowvel_core::rng::Rng;
 use flowvel_core::{
-    solve_velocity, solve_velocity_masked, FeatureMotion, Geometry, Plane, RejectConfig, Rejector,
-    SolveConfig,
+    solve_velocity, solve_velocity_masked, FeatureMotion, Geometry, Plane, RejectConfig, Rejector, SolveConfig,
 };
 use nalgebra::Vector3;
 
@@ -19,13 +18,7 @@ fn noisy(rng: &mut Rng, pts: &mut [FeatureMotion]) {
 }
 
 /// A mover: a static point plus the image motion of its own velocity on the ground.
-fn movers(
-    rng: &mut Rng,
-    plane: &Plane,
-    v: &Vector3<f64>,
-    w: &Vector3<f64>,
-    count: usize,
-) -> Vec<FeatureMotion> {
+fn movers(rng: &mut Rng, plane: &Plane, v: &Vector3<f64>, w: &Vector3<f64>, count: usize) -> Vec<FeatureMotion> {
     let mut out = scene(rng, plane, v, w, count, 0.6, 0.45);
     for p in &mut out {
         // Objects moving at 0.5-2 m/s in a random ground direction, seen from d.
@@ -67,11 +60,7 @@ fn run(seed: u64, mover_share: f64, second_plane_share: f64) -> Case {
     }
     bad.extend(roof_pts);
     noisy(&mut rng, &mut bad);
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::new(0.0, -0.02, 0.2),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::new(0.0, -0.02, 0.2) };
     let cfg = SolveConfig::default();
     let clean = solve_velocity(&good, &g, &cfg).unwrap();
     // Interleave so that the outliers are not a contiguous block.
@@ -94,12 +83,7 @@ fn run(seed: u64, mover_share: f64, second_plane_share: f64) -> Case {
     let (sol, stats) = rej.solve_backward(&all, &g).unwrap();
     assert_eq!(stats.input, all.len());
     assert_eq!(stats.used, rej.inliers().iter().filter(|&&b| b).count());
-    let mover_kept = rej
-        .inliers()
-        .iter()
-        .zip(&is_bad)
-        .filter(|(k, b)| **k && **b)
-        .count();
+    let mover_kept = rej.inliers().iter().zip(&is_bad).filter(|(k, b)| **k && **b).count();
     Case {
         clean_err: (clean.v_cam - v).norm(),
         reject_err: (sol.v_cam - v).norm(),
@@ -117,22 +101,10 @@ fn thirty_percent_movers_within_2x_of_clean() {
         sum_clean += c.clean_err;
         sum_rej += c.reject_err;
         worst = worst.max(c.reject_err / c.clean_err.max(1e-4));
-        assert!(
-            c.plain_err > 5.0 * c.reject_err,
-            "seed {seed}: plain {} rej {}",
-            c.plain_err,
-            c.reject_err
-        );
-        assert!(
-            c.mover_kept <= 2,
-            "seed {seed}: {} movers kept",
-            c.mover_kept
-        );
+        assert!(c.plain_err > 5.0 * c.reject_err, "seed {seed}: plain {} rej {}", c.plain_err, c.reject_err);
+        assert!(c.mover_kept <= 2, "seed {seed}: {} movers kept", c.mover_kept);
     }
-    assert!(
-        sum_rej <= 2.0 * sum_clean,
-        "mean error {sum_rej} vs clean {sum_clean}"
-    );
+    assert!(sum_rej <= 2.0 * sum_clean, "mean error {sum_rej} vs clean {sum_clean}");
     assert!(worst < 4.0, "worst ratio {worst}");
 }
 
@@ -140,12 +112,7 @@ fn thirty_percent_movers_within_2x_of_clean() {
 fn second_plane_is_separated() {
     for seed in 0..30 {
         let c = run(100 + seed, 0.0, 0.3);
-        assert!(
-            c.reject_err <= 2.0 * c.clean_err.max(2e-3),
-            "seed {seed}: {} vs {}",
-            c.reject_err,
-            c.clean_err
-        );
+        assert!(c.reject_err <= 2.0 * c.clean_err.max(2e-3), "seed {seed}: {} vs {}", c.reject_err, c.clean_err);
         assert!(c.plain_err > 3.0 * c.reject_err, "seed {seed}");
     }
 }
@@ -170,11 +137,7 @@ fn forward_reference_from_imu() {
     let mut pts = scene(&mut rng, &plane, &v, &w, 60, 0.6, 0.45);
     pts.extend(movers(&mut rng, &plane, &v, &w, 40));
     noisy(&mut rng, &mut pts);
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::zeros(),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::zeros() };
     let mut rej = Rejector::new(128, RejectConfig::default());
     // The IMU's velocity has drifted by 10 %.
     let (sol, stats) = rej.solve_forward(&pts, &g, &(v * 1.1)).unwrap();
@@ -193,11 +156,7 @@ fn noise_free_with_outliers_is_exact() {
     let w = Vector3::new(1.0, -2.0, 3.0);
     let mut pts = scene(&mut rng, &plane, &v, &w, 70, 0.6, 0.45);
     pts.extend(movers(&mut rng, &plane, &v, &w, 30));
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::zeros(),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::zeros() };
     let mut rej = Rejector::new(100, RejectConfig::default());
     let (sol, stats) = rej.solve_backward(&pts, &g).unwrap();
     assert!((sol.v_cam - v).norm() < 1e-9, "{}", sol.v_cam);

@@ -20,19 +20,10 @@ fn noise_free_recovery_random_motions_planes_tilts_levers() {
         let lever = random_vec(&mut rng, 0.3);
         let count = 3 + rng.below(300);
         let pts = scene(&mut rng, &plane, &v, &w, count, 0.6, 0.45);
-        let g = Geometry {
-            plane,
-            omega_cam: w,
-            lever_cam: lever,
-        };
+        let g = Geometry { plane, omega_cam: w, lever_cam: lever };
         let sol = solve_velocity(&pts, &g, &cfg).unwrap_or_else(|e| panic!("case {case}: {e}"));
         let tol = 1e-9 * (1.0 + v.norm());
-        assert!(
-            (sol.v_cam - v).norm() < tol,
-            "case {case}: {} vs {}",
-            sol.v_cam,
-            v
-        );
+        assert!((sol.v_cam - v).norm() < tol, "case {case}: {} vs {}", sol.v_cam, v);
         let v_imu = v - w.cross(&lever);
         assert!((sol.v_imu - v_imu).norm() < tol, "case {case}");
         assert!(sol.residual_norm < 1e-9 * (1.0 + v.norm()) * (count as f64).sqrt());
@@ -53,11 +44,7 @@ fn convention_pinned_by_hand() {
         FeatureMotion::new(0.0, 0.5, -0.5, (-1.0 + 0.2) / 4.0),
         FeatureMotion::new(-0.5, -0.5, (-2.0 - 0.2) / 4.0, (-1.0 - 0.2) / 4.0),
     ];
-    let g = Geometry {
-        plane: Plane::level(2.0).unwrap(),
-        omega_cam: Vector3::zeros(),
-        lever_cam: Vector3::zeros(),
-    };
+    let g = Geometry { plane: Plane::level(2.0).unwrap(), omega_cam: Vector3::zeros(), lever_cam: Vector3::zeros() };
     let sol = solve_velocity(&pts, &g, &SolveConfig::default()).unwrap();
     assert!((sol.v_cam - v_cam).norm() < 1e-12, "{}", sol.v_cam);
     // Pure yaw of +1 rad/s (about +z, camera x towards y): a point at
@@ -73,47 +60,19 @@ fn convention_pinned_by_hand() {
 
 #[test]
 fn degenerate_inputs_are_typed_errors() {
-    let g = Geometry {
-        plane: Plane::level(1.0).unwrap(),
-        omega_cam: Vector3::zeros(),
-        lever_cam: Vector3::zeros(),
-    };
+    let g = Geometry { plane: Plane::level(1.0).unwrap(), omega_cam: Vector3::zeros(), lever_cam: Vector3::zeros() };
     let cfg = SolveConfig::default();
-    let two = [
-        FeatureMotion::new(0.1, 0.1, 0.0, 0.0),
-        FeatureMotion::new(-0.1, 0.2, 0.1, 0.0),
-    ];
-    assert!(matches!(
-        solve_velocity(&two, &g, &cfg),
-        Err(CoreError::TooFewPoints { got: 2, need: 3 })
-    ));
+    let two = [FeatureMotion::new(0.1, 0.1, 0.0, 0.0), FeatureMotion::new(-0.1, 0.2, 0.1, 0.0)];
+    assert!(matches!(solve_velocity(&two, &g, &cfg), Err(CoreError::TooFewPoints { got: 2, need: 3 })));
     let same = [FeatureMotion::new(0.1, 0.1, 0.3, 0.0); 10];
-    assert!(matches!(
-        solve_velocity(&same, &g, &cfg),
-        Err(CoreError::Degenerate { .. })
-    ));
+    assert!(matches!(solve_velocity(&same, &g, &cfg), Err(CoreError::Degenerate { .. })));
     let mut nan = vec![FeatureMotion::new(0.1, 0.1, 0.3, 0.0); 2];
     nan.push(FeatureMotion::new(f64::NAN, 0.0, 0.0, 0.0));
-    assert!(matches!(
-        solve_velocity(&nan, &g, &cfg),
-        Err(CoreError::TooFewPoints { got: 2, .. })
-    ));
-    let bad_w = Geometry {
-        omega_cam: Vector3::new(f64::INFINITY, 0.0, 0.0),
-        ..g
-    };
-    assert!(matches!(
-        solve_velocity(&same, &bad_w, &cfg),
-        Err(CoreError::NonFinite { .. })
-    ));
-    let tilted = Geometry {
-        plane: Plane::new(Vector3::new(1.0, 0.0, 0.3), 1.0).unwrap(),
-        ..g
-    };
-    assert!(matches!(
-        solve_velocity(&same, &tilted, &cfg),
-        Err(CoreError::TiltTooLarge { .. })
-    ));
+    assert!(matches!(solve_velocity(&nan, &g, &cfg), Err(CoreError::TooFewPoints { got: 2, .. })));
+    let bad_w = Geometry { omega_cam: Vector3::new(f64::INFINITY, 0.0, 0.0), ..g };
+    assert!(matches!(solve_velocity(&same, &bad_w, &cfg), Err(CoreError::NonFinite { .. })));
+    let tilted = Geometry { plane: Plane::new(Vector3::new(1.0, 0.0, 0.3), 1.0).unwrap(), ..g };
+    assert!(matches!(solve_velocity(&same, &tilted, &cfg), Err(CoreError::TiltTooLarge { .. })));
 }
 
 #[test]
@@ -123,11 +82,7 @@ fn error_model_tracks_noise() {
     let plane = Plane::level(1.5).unwrap();
     let v = Vector3::new(1.0, -0.5, 0.3);
     let w = Vector3::new(0.2, -0.1, 0.3);
-    let g = Geometry {
-        plane,
-        omega_cam: w,
-        lever_cam: Vector3::zeros(),
-    };
+    let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::zeros() };
     let sigma = 2e-3;
     let mut errs = Vec::new();
     let mut var_pred = 0.0;
@@ -139,12 +94,7 @@ fn error_model_tracks_noise() {
         }
         let sol = solve_velocity(&pts, &g, &SolveConfig::default()).unwrap();
         let e = sol.v_cam - v;
-        assert!(
-            e.norm() <= sol.bound * 1.0001,
-            "bound {} < error {}",
-            sol.bound,
-            e.norm()
-        );
+        assert!(e.norm() <= sol.bound * 1.0001, "bound {} < error {}", sol.bound, e.norm());
         errs.push(e);
         var_pred += sol.cov.trace();
     }
@@ -152,8 +102,5 @@ fn error_model_tracks_noise() {
     var_pred /= errs.len() as f64;
     // SPEC's s^2 divides by 3l-3 where 2l-3 would be unbiased: expect 0.5..1.5 of the truth.
     let ratio = var_pred / var_meas;
-    assert!(
-        (0.4..1.5).contains(&ratio),
-        "predicted/measured variance {ratio}"
-    );
+    assert!((0.4..1.5).contains(&ratio), "predicted/measured variance {ratio}");
 }

@@ -4,9 +4,7 @@ use std::io::Read;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use flowvel_core::{
-    solve_velocity, FeatureMotion, Geometry, Plane, RejectConfig, Rejector, SolveConfig,
-};
+use flowvel_core::{solve_velocity, FeatureMotion, Geometry, Plane, RejectConfig, Rejector, SolveConfig};
 use nalgebra::Vector3;
 use serde::Serialize;
 
@@ -50,9 +48,7 @@ struct SolveOut {
 
 pub fn run(args: &SolveArgs) -> Result<()> {
     let mut text = String::new();
-    std::io::stdin()
-        .read_to_string(&mut text)
-        .context("reading stdin")?;
+    std::io::stdin().read_to_string(&mut text).context("reading stdin")?;
     let out = solve_text(&text, args)?;
     println!("{}", serde_json::to_string(&out)?);
     Ok(())
@@ -60,37 +56,20 @@ pub fn run(args: &SolveArgs) -> Result<()> {
 
 fn solve_text(text: &str, args: &SolveArgs) -> Result<SolveOut> {
     let rows = read_columns(text, &["x", "y", "dx", "dy"])?;
-    let points: Vec<FeatureMotion> = rows
-        .iter()
-        .map(|r| FeatureMotion::new(r[0], r[1], r[2], r[3]))
-        .collect();
+    let points: Vec<FeatureMotion> = rows.iter().map(|r| FeatureMotion::new(r[0], r[1], r[2], r[3])).collect();
     let plane = Plane::new(Vector3::from(args.normal), args.distance)?;
-    let g = Geometry {
-        plane,
-        omega_cam: Vector3::from(args.omega),
-        lever_cam: Vector3::from(args.lever),
-    };
+    let g = Geometry { plane, omega_cam: Vector3::from(args.omega), lever_cam: Vector3::from(args.lever) };
     if !(args.max_tilt.is_finite() && (0.0..=90.0).contains(&args.max_tilt)) {
-        anyhow::bail!(
-            "--max-tilt {} must be between 0 and 90 degrees",
-            args.max_tilt
-        );
+        anyhow::bail!("--max-tilt {} must be between 0 and 90 degrees", args.max_tilt);
     }
-    let solve = SolveConfig {
-        max_tilt: args.max_tilt.to_radians(),
-        ..SolveConfig::default()
-    };
+    let solve = SolveConfig { max_tilt: args.max_tilt.to_radians(), ..SolveConfig::default() };
     let (sol, rejected) = if args.reject {
         if let Some(s) = args.flow_sigma {
             if !(s.is_finite() && s > 0.0) {
                 anyhow::bail!("--flow-sigma {s} must be positive");
             }
         }
-        let cfg = RejectConfig {
-            solve,
-            flow_sigma: args.flow_sigma,
-            ..RejectConfig::default()
-        };
+        let cfg = RejectConfig { solve, flow_sigma: args.flow_sigma, ..RejectConfig::default() };
         let mut rej = Rejector::new(points.len(), cfg);
         let (sol, stats) = rej.solve_backward(&points, &g)?;
         (sol, stats.rejected())

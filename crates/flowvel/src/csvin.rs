@@ -12,21 +12,14 @@ pub fn read_columns(text: &str, names: &[&str]) -> Result<Vec<Vec<f64>>> {
         !t.is_empty() && !t.starts_with('#')
     });
     let Some((_, header)) = lines.next() else {
-        bail!(
-            "empty input: expected a CSV header with columns {}",
-            names.join(",")
-        );
+        bail!("empty input: expected a CSV header with columns {}", names.join(","));
     };
     let cols: Vec<&str> = header.split(',').map(|c| c.trim()).collect();
     let mut idx = Vec::with_capacity(names.len());
     for n in names {
         match cols.iter().position(|c| c == n) {
             Some(i) => idx.push(i),
-            None => bail!(
-                "missing column '{n}' in header '{}' (need {})",
-                header.trim(),
-                names.join(",")
-            ),
+            None => bail!("missing column '{n}' in header '{}' (need {})", header.trim(), names.join(",")),
         }
     }
     let mut rows = Vec::new();
@@ -37,9 +30,8 @@ pub fn read_columns(text: &str, names: &[&str]) -> Result<Vec<Vec<f64>>> {
             let Some(f) = fields.get(i) else {
                 bail!("line {}: missing value for column '{n}'", lineno + 1);
             };
-            let v: f64 = f.parse().with_context(|| {
-                format!("line {}: column '{n}': '{f}' is not a number", lineno + 1)
-            })?;
+            let v: f64 =
+                f.parse().with_context(|| format!("line {}: column '{n}': '{f}' is not a number", lineno + 1))?;
             if !v.is_finite() {
                 bail!("line {}: column '{n}': '{f}' is not finite", lineno + 1);
             }
@@ -58,9 +50,7 @@ pub fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
     }
     let mut out = [0.0; 3];
     for (o, p) in out.iter_mut().zip(&parts) {
-        *o = p
-            .parse::<f64>()
-            .map_err(|_| format!("'{p}' is not a number"))?;
+        *o = p.parse::<f64>().map_err(|_| format!("'{p}' is not a number"))?;
         if !o.is_finite() {
             return Err(format!("'{p}' is not finite"));
         }
@@ -77,10 +67,7 @@ mod tests {
         let t = "y, x ,z\n1,2,3\n\n# c\n4,5,6\n";
         let r = read_columns(t, &["x", "y"]).unwrap();
         assert_eq!(r, vec![vec![2.0, 1.0], vec![5.0, 4.0]]);
-        assert!(read_columns(t, &["w"])
-            .unwrap_err()
-            .to_string()
-            .contains("missing column 'w'"));
+        assert!(read_columns(t, &["w"]).unwrap_err().to_string().contains("missing column 'w'"));
         let e = read_columns("x,y\n1,a\n", &["x", "y"]).unwrap_err();
         assert!(format!("{e:#}").contains("line 2: column 'y': 'a' is not a number"));
         assert!(read_columns("x,y\n1\n", &["x", "y"]).is_err());

@@ -9,14 +9,11 @@ use clap::{Parser, Subcommand};
 
 mod cmd_solve;
 mod csvin;
+mod plot;
 mod study;
 
 #[derive(Debug, Parser)]
-#[command(
-    name = "flowvel",
-    version,
-    about = "Optical velocity over ground for a small drone without GPS"
-)]
+#[command(name = "flowvel", version, about = "Optical velocity over ground for a small drone without GPS")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -12,10 +12,7 @@ use serde_json::Value;
 struct Lcg(u64);
 impl Lcg {
     fn f(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn r(&mut self, lo: f64, hi: f64) -> f64 {
@@ -28,11 +25,7 @@ impl Lcg {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 /// CSV of `n` points on the plane n.X = d seen by a camera moving with v, w.
@@ -61,10 +54,7 @@ fn make_csv(
         let dx = (xd[0] * z - xw[0] * xd[2]) / (z * z) + noise * rng.g();
         let dy = (xd[1] * z - xw[1] * xd[2]) / (z * z) + noise * rng.g();
         let p = [xw[0] / z, xw[1] / z, dx, dy];
-        s.push_str(&format!(
-            "{:.17e},{:.17e},{:.17e},{:.17e}\n",
-            p[0], p[1], p[2], p[3]
-        ));
+        s.push_str(&format!("{:.17e},{:.17e},{:.17e},{:.17e}\n", p[0], p[1], p[2], p[3]));
         pts.push(p);
     }
     (s, pts)
@@ -83,27 +73,14 @@ fn run(csv: &str, args: &[String]) -> (bool, String, String) {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(csv.as_bytes())
-        .unwrap();
+    child.stdin.take().unwrap().write_all(csv.as_bytes()).unwrap();
     let out = child.wait_with_output().unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
 fn vec3(v: &Value, k: &str) -> [f64; 3] {
     let a = v[k].as_array().unwrap();
-    [
-        a[0].as_f64().unwrap(),
-        a[1].as_f64().unwrap(),
-        a[2].as_f64().unwrap(),
-    ]
+    [a[0].as_f64().unwrap(), a[1].as_f64().unwrap(), a[2].as_f64().unwrap()]
 }
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -179,36 +156,17 @@ fn reject_with_thirty_percent_movers() {
         let jp: Value = serde_json::from_str(&out_plain).unwrap();
         assert!(dist(vec3(&jp, "v_cam"), v) > 3.0 * dist(vec3(&jr, "v_cam"), v));
     }
-    assert!(
-        sum_rej <= 2.0 * sum_clean,
-        "reject {sum_rej} vs clean {sum_clean}"
-    );
+    assert!(sum_rej <= 2.0 * sum_clean, "reject {sum_rej} vs clean {sum_clean}");
 }
 
 #[test]
 fn bad_input_is_one_line_error() {
     let cases: [(&str, &[&str], &str); 6] = [
         ("x,y,dx\n1,2,3\n", &["--distance=1"], "missing column 'dy'"),
-        (
-            "x,y,dx,dy\n1,2,a,4\n0,0,0,0\n1,1,1,1\n",
-            &["--distance=1"],
-            "not a number",
-        ),
-        (
-            "x,y,dx,dy\n0.1,0.2,0.3,0.4\n0.2,0.1,0.0,0.1\n",
-            &["--distance=1"],
-            "too few",
-        ),
-        (
-            "x,y,dx,dy\n0.1,0.1,0.3,0.4\n0.1,0.1,0.3,0.4\n0.1,0.1,0.3,0.4\n",
-            &["--distance=1"],
-            "degenerate",
-        ),
-        (
-            "x,y,dx,dy\n0.1,0.1,0.3,0.4\n",
-            &["--distance=-1"],
-            "distance",
-        ),
+        ("x,y,dx,dy\n1,2,a,4\n0,0,0,0\n1,1,1,1\n", &["--distance=1"], "not a number"),
+        ("x,y,dx,dy\n0.1,0.2,0.3,0.4\n0.2,0.1,0.0,0.1\n", &["--distance=1"], "too few"),
+        ("x,y,dx,dy\n0.1,0.1,0.3,0.4\n0.1,0.1,0.3,0.4\n0.1,0.1,0.3,0.4\n", &["--distance=1"], "degenerate"),
+        ("x,y,dx,dy\n0.1,0.1,0.3,0.4\n", &["--distance=-1"], "distance"),
         ("", &["--distance=1"], "empty input"),
     ];
     for (csv, args, want) in cases {

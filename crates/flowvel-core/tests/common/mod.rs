@@ -13,10 +13,7 @@ pub fn observe(xw: &Vector3<f64>, v_cam: &Vector3<f64>, omega_cam: &Vector3<f64>
     let xdot3 = -omega_cam.cross(xw) - v_cam;
     let z = xw.z;
     let x = Vector2::new(xw.x / z, xw.y / z);
-    let xdot = Vector2::new(
-        (xdot3.x * z - xw.x * xdot3.z) / (z * z),
-        (xdot3.y * z - xw.y * xdot3.z) / (z * z),
-    );
+    let xdot = Vector2::new((xdot3.x * z - xw.x * xdot3.z) / (z * z), (xdot3.y * z - xw.y * xdot3.z) / (z * z));
     FeatureMotion { x, xdot }
 }
 
@@ -54,9 +51,5 @@ pub fn random_unit_within(rng: &mut Rng, max_tilt: f64) -> Vector3<f64> {
 }
 
 pub fn random_vec(rng: &mut Rng, scale: f64) -> Vector3<f64> {
-    Vector3::new(
-        rng.range(-scale, scale),
-        rng.range(-scale, scale),
-        rng.range(-scale, scale),
-    )
+    Vector3::new(rng.range(-scale, scale), rng.range(-scale, scale), rng.range(-scale, scale))
 }
