@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod cmd_solve;
+mod cmd_track;
 mod csvin;
 mod plot;
 mod study;
@@ -25,6 +26,10 @@ enum Command {
     Solve(cmd_solve::SolveArgs),
     /// Run a simulation study of the thesis (or --list them).
     Study(study::StudyArgs),
+    /// Track corners from one image into another (CSV x0,y0,x1,y1,status,error on stdout).
+    Track(cmd_track::TrackArgs),
+    /// Track through an image sequence as the loop does (CSV tracks on stdout, timing to --json).
+    TrackSeq(cmd_track::TrackSeqArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,6 +37,8 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Solve(a) => cmd_solve::run(a),
         Command::Study(a) => study::run(a),
+        Command::Track(a) => cmd_track::track(a),
+        Command::TrackSeq(a) => cmd_track::track_seq(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

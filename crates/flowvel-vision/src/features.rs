@@ -1,0 +1,261 @@
+//! The tracked feature set: ids and ages across frames, lost points
+//! dropped, and an even spread kept by topping up per grid cell (the
+//! velocity solve is biased by an off-centre spread, SPEC section 5, fig. 5.6).
+//!
+//! One frame is `load_frame` (pyramid of the new frame), `track` (the
+//! features of the previous frame into it), `top_up` (new corners only in
+//! cells short of their share; the caller decides when the budget allows)
+//! and `advance` (the new pyramid becomes the previous one: a swap).
+
+use crate::detect::{Detector, Rect, ShiTomasiParams};
+use crate::lk::{LkParams, LkStatus, Tracker};
+use crate::pyramid::Pyramid;
+use crate::{GrayView, VisionError};
+
+/// Settings of the feature set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureSetParams {
+    /// Features kept at most (and aimed for).
+    pub max_features: usize,
+    /// Grid for the even spread: columns and rows.
+    pub grid_cols: usize,
+    pub grid_rows: usize,
+    pub lk: LkParams,
+    pub detect: ShiTomasiParams,
+}
+
+impl Default for FeatureSetParams {
+    fn default() -> Self {
+        Self {
+            max_features: 100,
+            grid_cols: 4,
+            grid_rows: 3,
+            lk: LkParams::default(),
+            detect: ShiTomasiParams::default(),
+        }
+    }
+}
+
+/// One feature followed from the previous frame into the current one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    pub id: u64,
+    /// Frames this feature has been tracked so far (0: detected in the previous frame).
+    pub age: u32,
+    pub prev: [f32; 2],
+    pub next: [f32; 2],
+    pub status: LkStatus,
+    /// Mean absolute intensity difference over the window.
+    pub error: f32,
+}
+
+/// A feature of the current frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Feature {
+    pub id: u64,
+    pub age: u32,
+    pub pos: [f32; 2],
+}
+
+/// The workspace of the whole front end for one frame size.
+#[derive(Debug, Clone)]
+pub struct FeatureSet {
+    params: FeatureSetParams,
+    width: usize,
+    height: usize,
+    prev: Pyramid,
+    next: Pyramid,
+    has_prev: bool,
+    loaded: bool,
+    tracker: Tracker,
+    detector: Detector,
+    feats: Vec<Feature>,
+    pts: Vec<[f32; 2]>,
+    guess: Vec<[f32; 2]>,
+    status: Vec<LkStatus>,
+    err: Vec<f32>,
+    tracks: Vec<Track>,
+    new_pts: Vec<[f32; 2]>,
+    cell_count: Vec<usize>,
+    next_id: u64,
+}
+
+impl FeatureSet {
+    pub fn new(width: usize, height: usize, params: FeatureSetParams) -> Result<Self, VisionError> {
+        if params.max_features == 0 || params.grid_cols == 0 || params.grid_rows == 0 {
+            return Err(VisionError::BadParameter("max_features and grid must be positive"));
+        }
+        let n = params.max_features;
+        let detect = ShiTomasiParams { max_corners: params.detect.max_corners.max(n), ..params.detect };
+        Ok(Self {
+            params,
+            width,
+            height,
+            prev: Pyramid::new(width, height, params.lk.max_level)?,
+            next: Pyramid::new(width, height, params.lk.max_level)?,
+            has_prev: false,
+            loaded: false,
+            tracker: Tracker::new(params.lk, n)?,
+            detector: Detector::new(width, height, detect, 2 * n)?,
+            feats: Vec::with_capacity(n),
+            pts: Vec::with_capacity(n),
+            guess: Vec::with_capacity(n),
+            status: Vec::with_capacity(n),
+            err: Vec::with_capacity(n),
+            tracks: Vec::with_capacity(n),
+            new_pts: Vec::with_capacity(n),
+            cell_count: vec![0; params.grid_cols * params.grid_rows],
+            next_id: 0,
+        })
+    }
+
+    /// Smooths each frame's base image before tracking (see
+    /// [`Pyramid::with_prefilter`]); detection then sees the smoothed image too.
+    pub fn with_prefilter(mut self, on: bool) -> Self {
+        self.prev = self.prev.with_prefilter(on);
+        self.next = self.next.with_prefilter(on);
+        self
+    }
+
+    pub fn params(&self) -> &FeatureSetParams {
+        &self.params
+    }
+
+    /// Features in the current frame.
+    pub fn features(&self) -> &[Feature] {
+        &self.feats
+    }
+
+    /// The tracks of the last `track` call.
+    pub fn tracks(&self) -> &[Track] {
+        &self.tracks
+    }
+
+    /// The pyramid of the newest frame.
+    pub fn current_pyramid(&self) -> &Pyramid {
+        &self.next
+    }
+
+    /// Builds the pyramid of a new frame.
+    pub fn load_frame(&mut self, frame: &GrayView<'_>) -> Result<(), VisionError> {
+        self.next.build(frame)?;
+        self.loaded = true;
+        Ok(())
+    }
+
+    /// Tracks the features into the loaded frame, starting each search at
+    /// `predict(position)` (the identity, or a position predicted from the
+    /// gyro and velocity). Lost features are dropped; the rest age by one.
+    pub fn track(&mut self, predict: impl Fn([f32; 2]) -> [f32; 2]) -> Result<&[Track], VisionError> {
+        self.tracks.clear();
+        if !(self.has_prev && self.loaded) || self.feats.is_empty() {
+            return Ok(&self.tracks);
+        }
+        self.pts.clear();
+        self.guess.clear();
+        self.status.clear();
+        self.err.clear();
+        for f in &self.feats {
+            self.pts.push(f.pos);
+            self.guess.push(predict(f.pos));
+            self.status.push(LkStatus::Tracked);
+            self.err.push(0.0);
+        }
+        self.tracker.track(&self.prev, &self.next, &self.pts, &mut self.guess, &mut self.status, &mut self.err)?;
+        let (w, h) = (self.width as f32, self.height as f32);
+        let mut keep = 0;
+        for i in 0..self.feats.len() {
+            let f = self.feats[i];
+            let q = self.guess[i];
+            let mut st = self.status[i];
+            // Points whose window centre left the image are lost, as OpenCV's status.
+            if st.is_tracked() && !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] <= w - 1.0 && q[1] <= h - 1.0) {
+                st = LkStatus::OutOfImage;
+            }
+            self.tracks.push(Track { id: f.id, age: f.age, prev: f.pos, next: q, status: st, error: self.err[i] });
+            if st.is_tracked() {
+                self.feats[keep] = Feature { id: f.id, age: f.age + 1, pos: q };
+                keep += 1;
+            }
+        }
+        self.feats.truncate(keep);
+        Ok(&self.tracks)
+    }
+
+    fn cell_of(&self, p: [f32; 2]) -> usize {
+        let cx = ((p[0].max(0.0) / self.width as f32 * self.params.grid_cols as f32) as usize)
+            .min(self.params.grid_cols - 1);
+        let cy = ((p[1].max(0.0) / self.height as f32 * self.params.grid_rows as f32) as usize)
+            .min(self.params.grid_rows - 1);
+        cy * self.params.grid_cols + cx
+    }
+
+    fn cell_rect(&self, c: usize) -> Rect {
+        let (cx, cy) = (c % self.params.grid_cols, c / self.params.grid_cols);
+        let (gc, gr) = (self.params.grid_cols, self.params.grid_rows);
+        Rect {
+            x0: cx * self.width / gc,
+            y0: cy * self.height / gr,
+            x1: (cx + 1) * self.width / gc,
+            y1: (cy + 1) * self.height / gr,
+        }
+    }
+
+    /// Detects up to `budget` new features in the loaded frame, only in grid
+    /// cells holding fewer than their share. Returns how many were added.
+    pub fn top_up(&mut self, budget: usize) -> Result<usize, VisionError> {
+        if !self.loaded {
+            return Ok(0);
+        }
+        let room = self.params.max_features.saturating_sub(self.feats.len()).min(budget);
+        if room == 0 {
+            return Ok(0);
+        }
+        let cells = self.cell_count.len();
+        let share = self.params.max_features.div_ceil(cells);
+        self.cell_count.fill(0);
+        for i in 0..self.feats.len() {
+            let c = self.cell_of(self.feats[i].pos);
+            self.cell_count[c] += 1;
+        }
+        self.pts.clear();
+        self.pts.extend(self.feats.iter().map(|f| f.pos));
+        let mut added = 0;
+        for c in 0..cells {
+            if added >= room {
+                break;
+            }
+            let missing = share.saturating_sub(self.cell_count[c]).min(room - added);
+            if missing == 0 {
+                continue;
+            }
+            self.new_pts.clear();
+            let rect = self.cell_rect(c);
+            let n = self.detector.detect(self.next.level(0), &[rect], &self.pts, missing, &mut self.new_pts)?;
+            for k in 0..n {
+                let p = self.new_pts[k];
+                self.feats.push(Feature { id: self.next_id, age: 0, pos: p });
+                self.pts.push(p);
+                self.next_id += 1;
+            }
+            added += n;
+        }
+        Ok(added)
+    }
+
+    /// The loaded frame becomes the previous one.
+    pub fn advance(&mut self) {
+        if self.loaded {
+            std::mem::swap(&mut self.prev, &mut self.next);
+            self.has_prev = true;
+            self.loaded = false;
+        }
+    }
+
+    /// Forgets every feature (e.g. after a long gap between frames).
+    pub fn reset(&mut self) {
+        self.feats.clear();
+        self.tracks.clear();
+        self.has_prev = false;
+    }
+}

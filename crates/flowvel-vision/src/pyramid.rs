@@ -1,0 +1,285 @@
+//! Gaussian image pyramid with Scharr gradients per level (SPEC section 8).
+//!
+//! Level 0 is a copy of the frame; level k+1 is the 5-tap Gaussian
+//! (1 4 6 4 1)/16 downsample of level k, as Bouguet's implementation and
+//! OpenCV's pyrDown (border reflect-101, size `(w+1)/2`). Each level carries
+//! its Scharr derivatives (3 10 3 smoothing, central difference, border
+//! replicate; scaled by 32 against the unit gradient), which the tracker
+//! uses for the template and the detector for the structure tensor. Built
+//! once per frame: the pyramid of frame k+1 becomes the previous one of the
+//! next step by a swap, never rebuilt.
+
+use crate::{GrayView, VisionError};
+
+/// One level: image and gradients, tightly packed, `w * h` each.
+#[derive(Debug, Clone)]
+pub struct Level {
+    pub width: usize,
+    pub height: usize,
+    pub img: Vec<u8>,
+    pub gx: Vec<i16>,
+    pub gy: Vec<i16>,
+}
+
+impl Level {
+    fn new(width: usize, height: usize) -> Self {
+        let n = width * height;
+        Self { width, height, img: vec![0; n], gx: vec![0; n], gy: vec![0; n] }
+    }
+}
+
+/// A pyramid sized once for frames of one size.
+#[derive(Debug, Clone)]
+pub struct Pyramid {
+    levels: Vec<Level>,
+    tmp: Vec<u16>,
+    row: Vec<i16>,
+    prefilter: bool,
+}
+
+/// Smallest side a level may have: below this a 21 px window sees mostly border.
+const MIN_SIDE: usize = 8;
+
+impl Pyramid {
+    /// A pyramid of `1 + max_level` images for `width x height` frames
+    /// (fewer when the image gets too small).
+    pub fn new(width: usize, height: usize, max_level: usize) -> Result<Self, VisionError> {
+        if width < MIN_SIDE || height < MIN_SIDE {
+            return Err(VisionError::BadParameter("frame smaller than 8x8"));
+        }
+        let mut levels = vec![Level::new(width, height)];
+        let (mut w, mut h) = (width, height);
+        for _ in 0..max_level {
+            let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
+            if nw < MIN_SIDE || nh < MIN_SIDE {
+                break;
+            }
+            levels.push(Level::new(nw, nh));
+            (w, h) = (nw, nh);
+        }
+        Ok(Self { levels, tmp: vec![0; height * width], row: vec![0; width + 2], prefilter: false })
+    }
+
+    /// Smooths level 0 with a 3x3 binomial (1 2 1)^2/16 before anything else
+    /// (sigma about 0.7 px). Sharp, nearly aliased frames otherwise lock the
+    /// sub-pixel estimate towards whole pixels: the template is sampled at
+    /// the corner's integer position, the next frame bilinearly in between,
+    /// which low-passes only one of the two.
+    pub fn with_prefilter(mut self, on: bool) -> Self {
+        self.prefilter = on;
+        self
+    }
+
+    pub fn levels(&self) -> usize {
+        self.levels.len()
+    }
+
+    pub fn level(&self, i: usize) -> &Level {
+        &self.levels[i.min(self.levels.len() - 1)]
+    }
+
+    pub fn width(&self) -> usize {
+        self.levels[0].width
+    }
+
+    pub fn height(&self) -> usize {
+        self.levels[0].height
+    }
+
+    /// Builds every level from `frame` (same size as at construction).
+    pub fn build(&mut self, frame: &GrayView<'_>) -> Result<(), VisionError> {
+        let (w, h) = (self.width(), self.height());
+        if frame.width() != w || frame.height() != h {
+            return Err(VisionError::SizeMismatch {
+                width: frame.width(),
+                height: frame.height(),
+                expected_width: w,
+                expected_height: h,
+            });
+        }
+        if self.prefilter {
+            binomial3(frame, &mut self.levels[0], &mut self.tmp);
+        } else {
+            let l0 = &mut self.levels[0];
+            for y in 0..h {
+                l0.img[y * w..(y + 1) * w].copy_from_slice(frame.row(y));
+            }
+        }
+        for i in 1..self.levels.len() {
+            let (lo, hi) = self.levels.split_at_mut(i);
+            pyr_down(&lo[i - 1], &mut hi[0], &mut self.tmp);
+        }
+        for l in &mut self.levels {
+            scharr(l, &mut self.row);
+        }
+        Ok(())
+    }
+}
+
+/// 3x3 binomial blur of the frame into level 0 (reflect-101 borders).
+fn binomial3(frame: &GrayView<'_>, dst: &mut Level, tmp: &mut [u16]) {
+    let (w, h) = (dst.width, dst.height);
+    for y in 0..h {
+        let s = frame.row(y);
+        let t = &mut tmp[y * w..(y + 1) * w];
+        t[0] = 2 * u16::from(s[0]) + 2 * u16::from(s[1.min(w - 1)]);
+        for x in 1..w - 1 {
+            t[x] = u16::from(s[x - 1]) + 2 * u16::from(s[x]) + u16::from(s[x + 1]);
+        }
+        t[w - 1] = 2 * u16::from(s[w - 1]) + 2 * u16::from(s[w.saturating_sub(2)]);
+    }
+    for y in 0..h {
+        let (a, c) = (reflect(y as isize - 1, h), reflect(y as isize + 1, h));
+        let out = &mut dst.img[y * w..(y + 1) * w];
+        for (x, o) in out.iter_mut().enumerate() {
+            let v = u32::from(tmp[a * w + x]) + 2 * u32::from(tmp[y * w + x]) + u32::from(tmp[c * w + x]);
+            *o = ((v + 8) >> 4) as u8;
+        }
+    }
+}
+
+/// Reflect-101 index: -1 -> 1, n -> n-2.
+#[inline]
+fn reflect(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    let r = if i < 0 {
+        -i
+    } else if i >= n {
+        2 * n - 2 - i
+    } else {
+        i
+    };
+    r.clamp(0, n - 1) as usize
+}
+
+/// 5-tap Gaussian downsample by 2 (OpenCV pyrDown).
+fn pyr_down(src: &Level, dst: &mut Level, tmp: &mut [u16]) {
+    let (sw, sh) = (src.width, src.height);
+    let (dw, dh) = (dst.width, dst.height);
+    // Horizontal pass on every source row into tmp (sh x dw), sums up to 16*255.
+    for y in 0..sh {
+        let s = &src.img[y * sw..(y + 1) * sw];
+        let t = &mut tmp[y * dw..(y + 1) * dw];
+        // Interior: 2x-2 >= 0 and 2x+2 < sw.
+        let first = 1usize.min(dw);
+        let last = if sw >= 3 { ((sw - 3) / 2 + 1).min(dw) } else { first };
+        for (x, tv) in t.iter_mut().enumerate().take(first) {
+            *tv = hsum_edge(s, x);
+        }
+        for x in first..last.max(first) {
+            let c = 2 * x;
+            t[x] = u16::from(s[c - 2])
+                + 4 * u16::from(s[c - 1])
+                + 6 * u16::from(s[c])
+                + 4 * u16::from(s[c + 1])
+                + u16::from(s[c + 2]);
+        }
+        for (x, tv) in t.iter_mut().enumerate().skip(last.max(first)) {
+            *tv = hsum_edge(s, x);
+        }
+    }
+    // Vertical pass.
+    for y in 0..dh {
+        let c = 2 * y as isize;
+        let r = [reflect(c - 2, sh), reflect(c - 1, sh), reflect(c, sh), reflect(c + 1, sh), reflect(c + 2, sh)];
+        let (a, b, m, d, e) = (
+            &tmp[r[0] * dw..(r[0] + 1) * dw],
+            &tmp[r[1] * dw..(r[1] + 1) * dw],
+            &tmp[r[2] * dw..(r[2] + 1) * dw],
+            &tmp[r[3] * dw..(r[3] + 1) * dw],
+            &tmp[r[4] * dw..(r[4] + 1) * dw],
+        );
+        let out = &mut dst.img[y * dw..(y + 1) * dw];
+        for (i, o) in out.iter_mut().enumerate() {
+            let s = u32::from(a[i]) + 4 * u32::from(b[i]) + 6 * u32::from(m[i]) + 4 * u32::from(d[i]) + u32::from(e[i]);
+            *o = ((s + 128) >> 8) as u8;
+        }
+    }
+}
+
+#[inline]
+fn hsum_edge(s: &[u8], x: usize) -> u16 {
+    let n = s.len();
+    let c = 2 * x as isize;
+    u16::from(s[reflect(c - 2, n)])
+        + 4 * u16::from(s[reflect(c - 1, n)])
+        + 6 * u16::from(s[reflect(c, n)])
+        + 4 * u16::from(s[reflect(c + 1, n)])
+        + u16::from(s[reflect(c + 2, n)])
+}
+
+/// Scharr gradients with reflect-101 borders (as OpenCV's LK derivatives),
+/// separably: gx is the central difference of the vertical (3 10 3)
+/// smoothing, gy the central difference of rows smoothed horizontally.
+fn scharr(l: &mut Level, row: &mut [i16]) {
+    let (w, h) = (l.width, l.height);
+    for y in 0..h {
+        let up = &l.img[reflect(y as isize - 1, h) * w..][..w];
+        let mid = &l.img[y * w..][..w];
+        let dn = &l.img[reflect(y as isize + 1, h) * w..][..w];
+        // Vertical smoothing into row[1..=w], mirrored at both ends.
+        for (i, ((&a, &b), &c)) in up.iter().zip(mid).zip(dn).enumerate() {
+            row[i + 1] = 3 * i16::from(a) + 10 * i16::from(b) + 3 * i16::from(c);
+        }
+        row[0] = row[2.min(w)];
+        row[w + 1] = row[w.saturating_sub(1).max(1)];
+        let gx = &mut l.gx[y * w..(y + 1) * w];
+        for (i, g) in gx.iter_mut().enumerate() {
+            *g = row[i + 2] - row[i];
+        }
+        // gy: (3 10 3) horizontally on the rows below minus above.
+        let gy = &mut l.gy[y * w..(y + 1) * w];
+        for (i, g) in gy.iter_mut().enumerate() {
+            let (il, ir) = (reflect(i as isize - 1, w), reflect(i as isize + 1, w));
+            let below = 3 * i16::from(dn[il]) + 10 * i16::from(dn[i]) + 3 * i16::from(dn[ir]);
+            let above = 3 * i16::from(up[il]) + 10 * i16::from(up[i]) + 3 * i16::from(up[ir]);
+            *g = below - above;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference;
+    use crate::GrayImage;
+
+    fn texture(w: usize, h: usize) -> GrayImage {
+        GrayImage::from_fn(w, h, |x, y| {
+            let v =
+                128.0 + 60.0 * ((x as f64) * 0.31).sin() * ((y as f64) * 0.17).cos() + ((x * 7 + y * 13) % 23) as f64;
+            v.clamp(0.0, 255.0) as u8
+        })
+    }
+
+    #[test]
+    fn matches_reference() {
+        for (w, h) in [(64, 48), (65, 47), (33, 9), (640, 480)] {
+            let img = texture(w, h);
+            let mut p = Pyramid::new(w, h, 3).unwrap();
+            p.build(&img.view()).unwrap();
+            let mut prev = img.clone();
+            for i in 0..p.levels() {
+                let l = p.level(i);
+                if i > 0 {
+                    let want = reference::pyr_down(&prev);
+                    assert_eq!((l.width, l.height), (want.width, want.height));
+                    assert_eq!(l.img, want.data, "level {i} of {w}x{h}");
+                    prev = want;
+                }
+                let (gx, gy) = reference::scharr(&prev);
+                assert_eq!(l.gx, gx, "gx level {i} of {w}x{h}");
+                assert_eq!(l.gy, gy, "gy level {i} of {w}x{h}");
+            }
+        }
+    }
+
+    #[test]
+    fn size_is_checked() {
+        let mut p = Pyramid::new(64, 48, 3).unwrap();
+        let img = texture(64, 47);
+        assert!(p.build(&img.view()).is_err());
+        assert!(Pyramid::new(4, 4, 1).is_err());
+        assert_eq!(Pyramid::new(20, 20, 5).unwrap().levels(), 2);
+    }
+}

@@ -1,0 +1,286 @@
+//! `flowvel track` (one image pair) and `flowvel track-seq` (a sequence the
+//! way the loop runs it: detect, track, top up).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use flowvel_vision::features::{FeatureSet, FeatureSetParams};
+use flowvel_vision::io::load_gray;
+use flowvel_vision::{Detector, LkParams, LkStatus, Pyramid, ShiTomasiParams, Tracker};
+use serde::Serialize;
+
+use crate::csvin::read_columns;
+
+/// Front-end settings shared by both commands.
+#[derive(Debug, Args, Clone)]
+pub struct FrontArgs {
+    /// Most corners to detect.
+    #[arg(long, default_value_t = 100)]
+    max_corners: usize,
+    /// Minimum distance between corners, pixels.
+    #[arg(long, default_value_t = 10.0)]
+    min_distance: f32,
+    /// Corner quality relative to the best corner.
+    #[arg(long, default_value_t = 0.01)]
+    quality: f32,
+    /// LK window side, pixels (odd).
+    #[arg(long, default_value_t = 21)]
+    window: usize,
+    /// Pyramid levels above the base (OpenCV's maxLevel).
+    #[arg(long, default_value_t = 3)]
+    levels: usize,
+    /// LK iterations per level.
+    #[arg(long, default_value_t = 30)]
+    iterations: usize,
+    /// LK stopping step, pixels.
+    #[arg(long, default_value_t = 0.01)]
+    epsilon: f32,
+    /// Smooth the base image by a 3x3 binomial before tracking (reduces pixel locking).
+    #[arg(long)]
+    prefilter: bool,
+}
+
+impl FrontArgs {
+    fn lk(&self) -> LkParams {
+        LkParams {
+            window: self.window,
+            max_level: self.levels,
+            max_iterations: self.iterations,
+            epsilon: self.epsilon,
+            ..LkParams::default()
+        }
+    }
+
+    fn detect(&self) -> ShiTomasiParams {
+        ShiTomasiParams {
+            max_corners: self.max_corners,
+            quality: self.quality,
+            min_distance: self.min_distance,
+            ..ShiTomasiParams::default()
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.max_corners == 0 {
+            bail!("--max-corners must be at least 1");
+        }
+        if !(self.quality > 0.0 && self.quality < 1.0) {
+            bail!("--quality {} must be between 0 and 1", self.quality);
+        }
+        if self.window < 3 || self.window % 2 == 0 {
+            bail!("--window {} must be odd and at least 3", self.window);
+        }
+        if !(self.min_distance >= 0.0 && self.epsilon >= 0.0) {
+            bail!("--min-distance and --epsilon must not be negative");
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct TrackArgs {
+    /// First image (PNG, JPEG, PGM; converted to grey).
+    prev: PathBuf,
+    /// Second image, same size.
+    next: PathBuf,
+    /// CSV with header x,y of points to track (pixels, origin at the top-left pixel centre);
+    /// without it corners are detected in PREV.
+    #[arg(long)]
+    points: Option<PathBuf>,
+    #[command(flatten)]
+    front: FrontArgs,
+}
+
+pub fn track(args: &TrackArgs) -> Result<()> {
+    args.front.check()?;
+    let a = load_gray(&args.prev)?;
+    let b = load_gray(&args.next)?;
+    if (a.width, a.height) != (b.width, b.height) {
+        bail!(
+            "{} is {}x{} but {} is {}x{}",
+            args.prev.display(),
+            a.width,
+            a.height,
+            args.next.display(),
+            b.width,
+            b.height
+        );
+    }
+    let levels = args.front.levels;
+    let mut pa = Pyramid::new(a.width, a.height, levels)?.with_prefilter(args.front.prefilter);
+    let mut pb = Pyramid::new(b.width, b.height, levels)?.with_prefilter(args.front.prefilter);
+    pa.build(&a.view())?;
+    pb.build(&b.view())?;
+    let pts: Vec<[f32; 2]> = match &args.points {
+        Some(f) => {
+            let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+            read_columns(&text, &["x", "y"])
+                .with_context(|| f.display().to_string())?
+                .iter()
+                .map(|r| [r[0] as f32, r[1] as f32])
+                .collect()
+        }
+        None => {
+            // Corners on the unfiltered image, as goodFeaturesToTrack sees it.
+            let mut praw = Pyramid::new(a.width, a.height, 0)?;
+            praw.build(&a.view())?;
+            let mut d = Detector::new(a.width, a.height, args.front.detect(), args.front.max_corners)?;
+            let mut out = Vec::new();
+            d.detect(praw.level(0), &[], &[], args.front.max_corners, &mut out)?;
+            out
+        }
+    };
+    let mut t = Tracker::new(args.front.lk(), pts.len())?;
+    let mut next = pts.clone();
+    let mut st = vec![LkStatus::Tracked; pts.len()];
+    let mut err = vec![0f32; pts.len()];
+    t.track(&pa, &pb, &pts, &mut next, &mut st, &mut err)?;
+    let mut s = String::from("x0,y0,x1,y1,status,error\n");
+    for i in 0..pts.len() {
+        let ok = st[i].is_tracked();
+        let _ = writeln!(s, "{},{},{},{},{},{}", pts[i][0], pts[i][1], next[i][0], next[i][1], u8::from(ok), err[i]);
+    }
+    print!("{s}");
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct TrackSeqArgs {
+    /// Folder of frames, processed in file-name order.
+    dir: PathBuf,
+    /// Write the timing summary as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[command(flatten)]
+    front: FrontArgs,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Summary3 {
+    pub median: f64,
+    pub p90: f64,
+    pub max: f64,
+}
+
+impl Summary3 {
+    pub fn of(v: &[f64]) -> Self {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        if s.is_empty() {
+            return Self { median: 0.0, p90: 0.0, max: 0.0 };
+        }
+        let q = |f: f64| s[((s.len() - 1) as f64 * f).round() as usize];
+        Self { median: q(0.5), p90: q(0.9), max: s[s.len() - 1] }
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct SeqTimes {
+    pyramid: Summary3,
+    detect: Summary3,
+    track: Summary3,
+    total: Summary3,
+}
+
+#[derive(Debug, Serialize)]
+struct SeqSummary {
+    frames: usize,
+    time_ms: SeqTimes,
+    mean_features: f64,
+}
+
+fn frames_in(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg" | "pgm" | "pnm"))
+        })
+        .collect();
+    v.sort();
+    if v.len() < 2 {
+        bail!("{} holds {} image(s); need at least 2", dir.display(), v.len());
+    }
+    Ok(v)
+}
+
+pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
+    args.front.check()?;
+    let files = frames_in(&args.dir)?;
+    let first = load_gray(&files[0])?;
+    let (w, h) = (first.width, first.height);
+    let params = FeatureSetParams {
+        max_features: args.front.max_corners,
+        lk: args.front.lk(),
+        detect: args.front.detect(),
+        ..FeatureSetParams::default()
+    };
+    let mut fs = FeatureSet::new(w, h, params)?.with_prefilter(args.front.prefilter);
+    let mut out = String::from("frame,id,x0,y0,x1,y1,status\n");
+    let (mut tp, mut td, mut tt, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut feats = 0usize;
+    for (k, f) in files.iter().enumerate() {
+        // Decoding is outside the timed work.
+        let img = if k == 0 { first.clone() } else { load_gray(f)? };
+        if (img.width, img.height) != (w, h) {
+            bail!("{} is {}x{}, the sequence is {w}x{h}", f.display(), img.width, img.height);
+        }
+        let t0 = Instant::now();
+        fs.load_frame(&img.view())?;
+        let t1 = Instant::now();
+        let tracks = fs.track(|p| p)?;
+        if k > 0 {
+            for t in tracks {
+                let _ = writeln!(
+                    out,
+                    "{},{},{},{},{},{},{}",
+                    k - 1,
+                    t.id,
+                    t.prev[0],
+                    t.prev[1],
+                    t.next[0],
+                    t.next[1],
+                    u8::from(t.status.is_tracked())
+                );
+            }
+        }
+        let t2 = Instant::now();
+        fs.top_up(args.front.max_corners)?;
+        let t3 = Instant::now();
+        fs.advance();
+        feats += fs.features().len();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        // The first frame has nothing to track: its full detection is not a steady-state frame.
+        if k > 0 {
+            tp.push(ms(t0, t1));
+            tt.push(ms(t1, t2));
+            td.push(ms(t2, t3));
+            tot.push(ms(t0, t3));
+        }
+    }
+    print!("{out}");
+    let summary = SeqSummary {
+        frames: files.len(),
+        time_ms: SeqTimes {
+            pyramid: Summary3::of(&tp),
+            detect: Summary3::of(&td),
+            track: Summary3::of(&tt),
+            total: Summary3::of(&tot),
+        },
+        mean_features: feats as f64 / files.len() as f64,
+    };
+    if let Some(j) = &args.json {
+        std::fs::write(j, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("writing {}", j.display()))?;
+    }
+    eprintln!(
+        "{} frames, {:.1} features on average; per frame (median): pyramid {:.3} ms, track {:.3} ms, detect {:.3} ms, total {:.3} ms",
+        summary.frames, summary.mean_features, summary.time_ms.pyramid.median, summary.time_ms.track.median, summary.time_ms.detect.median, summary.time_ms.total.median
+    );
+    Ok(())
+}
