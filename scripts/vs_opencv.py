@@ -112,20 +112,39 @@ def render_sequence(data, out_dir, frames=120, w=640, h=480):
 
 
 def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
+    """Per-frame times of OpenCV's loop on one thread.
+
+    The Python binding cannot pass precomputed pyramids to
+    calcOpticalFlowPyrLK (opencv issue 4777), so the LK call rebuilds the
+    pyramids of both images and the derivatives of the previous one. The fair
+    figure ("pyramid once per frame") therefore subtracts what the call
+    rebuilds, measured separately in the same loop:
+        fair = t_pyr_with_derivatives + (t_lk - 2 t_pyr_plain - (t_pyr_with_derivatives - t_pyr_plain)) + t_detect
+             = t_lk - t_pyr_plain + t_detect
+    Returns (fair, raw) arrays in ms, raw = what a Python user pays.
+    """
     cv2.setNumThreads(1)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     imgs = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
-    times = []
-    prev_pyr = None
+    fair, raw = [], []
+    prev = None
     pts = np.zeros((0, 1, 2), np.float32)
+    clock = time.perf_counter
     for k, img in enumerate(imgs):
-        t0 = time.perf_counter()
-        _, pyr = cv2.buildOpticalFlowPyramid(img, (win, win), levels, withDerivatives=True)
-        if prev_pyr is not None and len(pts):
-            nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev_pyr, pyr, pts, None, winSize=(win, win), maxLevel=levels, criteria=crit)
+        t0 = clock()
+        cv2.buildOpticalFlowPyramid(img, (win, win), levels, withDerivatives=True)
+        t1 = clock()
+        cv2.buildOpticalFlowPyramid(img, (win, win), levels, withDerivatives=False)
+        t2 = clock()
+        t_lk = 0.0
+        if prev is not None and len(pts):
+            a = clock()
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=(win, win), maxLevel=levels, criteria=crit)
+            t_lk = clock() - a
             h, w = img.shape
             good = (st.ravel() == 1) & (nxt[:, 0, 0] >= 0) & (nxt[:, 0, 1] >= 0) & (nxt[:, 0, 0] <= w - 1) & (nxt[:, 0, 1] <= h - 1)
             pts = nxt[good]
+        a = clock()
         if len(pts) < n:
             mask = np.full(img.shape, 255, np.uint8)
             for p in pts.reshape(-1, 2):
@@ -133,18 +152,20 @@ def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
             new = cv2.goodFeaturesToTrack(img, n - len(pts), 0.01, min_dist, mask=mask, blockSize=3)
             if new is not None:
                 pts = np.concatenate([pts, new.astype(np.float32)])
-        t1 = time.perf_counter()
+        t_det = clock() - a
         if k > 0:
-            times.append((t1 - t0) * 1e3)
-        prev_pyr = pyr
-    return np.array(times)
+            t_wd, t_nd = t1 - t0, t2 - t1
+            fair.append((t_lk - t_nd + t_det) * 1e3)
+            raw.append((t_wd + t_lk + t_det) * 1e3)
+        prev = img
+    return np.array(fair), np.array(raw)
 
 
 def speed(binary, data, frames):
     with tempfile.TemporaryDirectory() as d:
         render_sequence(data, d, frames)
         files = sorted(os.path.join(d, f) for f in os.listdir(d))
-        ocv = opencv_seq(files)
+        ocv, ocv_raw = opencv_seq(files)
         js = os.path.join(d, "summary.json")
         r = subprocess.run([binary, "track-seq", d, "--max-corners", "100", "--json", js], capture_output=True, text=True)
         if r.returncode != 0:
@@ -152,12 +173,13 @@ def speed(binary, data, frames):
         ours = json.load(open(js))
     ratio = ours["time_ms"]["total"]["median"] / float(np.median(ocv))
     print(f"640x480, {frames} frames, 100 features, one core ({os.uname().machine}, {cpu_name()}):")
-    print(f"  OpenCV {cv2.__version__}: median {np.median(ocv):.3f} ms/frame, p90 {np.percentile(ocv, 90):.3f}, max {ocv.max():.3f}")
+    print(f"  OpenCV {cv2.__version__}: median {np.median(ocv):.3f} ms/frame (pyramid once per frame), p90 {np.percentile(ocv, 90):.3f}, max {ocv.max():.3f};"
+          f" as called from Python {np.median(ocv_raw):.3f}")
     t = ours["time_ms"]
     print(f"  flowvel: median {t['total']['median']:.3f} ms/frame (pyramid {t['pyramid']['median']:.3f}, track {t['track']['median']:.3f}, "
           f"detect {t['detect']['median']:.3f}), p90 {t['total']['p90']:.3f}, max {t['total']['max']:.3f}")
     print(f"  ratio flowvel / OpenCV (median): {ratio:.3f}")
-    return ratio <= 0.5, {"opencv_median_ms": float(np.median(ocv)), "flowvel": t, "ratio": ratio}
+    return ratio <= 0.5, {"opencv_median_ms": float(np.median(ocv)), "opencv_python_median_ms": float(np.median(ocv_raw)), "flowvel": t, "ratio": ratio}
 
 
 def cpu_name():

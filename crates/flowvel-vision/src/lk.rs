@@ -119,15 +119,32 @@ fn grad_at(img: &[i16], width: usize, height: usize, x: isize, y: isize) -> f32 
     }
 }
 
+/// Lanes of the accumulators: window rows are padded to a multiple of this
+/// (zero gradient in the padding), so the hot loop runs on whole vectors.
+const LANES: usize = 8;
+/// Widest padded row the vectorised step handles (windows up to 63 px).
+const MAX_STRIDE: usize = 64;
+
 /// Samples a `win x win` window whose top-left pixel is at (x0, y0) with
-/// weights `w` from a u8 image into `out` (f32), scaled by `scale`.
+/// weights `w` from a u8 image into `out` (f32), rows `stride` apart; the
+/// padding of each row is left as it is (zero).
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn sample_u8(img: &[u8], width: usize, height: usize, x0: isize, y0: isize, w: [f32; 4], win: usize, out: &mut [f32]) {
+fn sample_u8(
+    img: &[u8],
+    width: usize,
+    height: usize,
+    x0: isize,
+    y0: isize,
+    w: [f32; 4],
+    win: usize,
+    stride: usize,
+    out: &mut [f32],
+) {
     let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height;
     if inside {
         let (x0, y0) = (x0 as usize, y0 as usize);
-        for (r, o) in out.chunks_exact_mut(win).enumerate() {
+        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
             let r0 = &img[(y0 + r) * width + x0..][..win + 1];
             let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
             for (j, v) in o.iter_mut().enumerate() {
@@ -138,7 +155,7 @@ fn sample_u8(img: &[u8], width: usize, height: usize, x0: isize, y0: isize, w: [
             }
         }
     } else {
-        for (r, o) in out.chunks_exact_mut(win).enumerate() {
+        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
             let ya = clamp_idx(y0 + r as isize, height) * width;
             let yb = clamp_idx(y0 + r as isize + 1, height) * width;
             for (j, v) in o.iter_mut().enumerate() {
@@ -164,6 +181,7 @@ fn sample_i16(
     y0: isize,
     w: [f32; 4],
     win: usize,
+    stride: usize,
     scale: f32,
     out: &mut [f32],
 ) {
@@ -171,7 +189,7 @@ fn sample_i16(
     let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height;
     if inside {
         let (x0, y0) = (x0 as usize, y0 as usize);
-        for (r, o) in out.chunks_exact_mut(win).enumerate() {
+        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
             let r0 = &img[(y0 + r) * width + x0..][..win + 1];
             let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
             for (j, v) in o.iter_mut().enumerate() {
@@ -182,7 +200,7 @@ fn sample_i16(
             }
         }
     } else {
-        for (r, o) in out.chunks_exact_mut(win).enumerate() {
+        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
             let (ya, yb) = (y0 + r as isize, y0 + r as isize + 1);
             for (j, v) in o.iter_mut().enumerate() {
                 let (xa, xb) = (x0 + j as isize, x0 + j as isize + 1);
@@ -195,11 +213,12 @@ fn sample_i16(
     }
 }
 
-/// Sums of the Newton step over the window: (sum e Ix, sum e Iy, sum e, sum J, sum |e|)
-/// with `e = I - (gain J + bias)`; the next image sampled on the fly.
+/// The right-hand side of the Newton step, `b = sum (I - gain J) grad I`,
+/// with the next image sampled on the fly. Eight independent lane sums per
+/// quantity let the compiler vectorise without reassociating floats.
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn mismatch(
+fn newton_rhs(
     img: &[u8],
     width: usize,
     height: usize,
@@ -207,64 +226,127 @@ fn mismatch(
     y0: isize,
     w: [f32; 4],
     win: usize,
+    stride: usize,
     ti: &[f32],
     tx: &[f32],
     ty: &[f32],
     gain: f32,
-    bias: f32,
-) -> [f32; 5] {
-    let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height;
-    let (mut bx, mut by, mut be, mut bj, mut ba) = (0f32, 0f32, 0f32, 0f32, 0f32);
+) -> [f32; 2] {
     let w = [w[0] * gain, w[1] * gain, w[2] * gain, w[3] * gain];
-    if inside {
+    let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + stride < width && (y0 as usize) + win < height;
+    if !inside {
+        return newton_rhs_border(img, width, height, x0, y0, w, win, stride, ti, tx, ty);
+    }
+    let (x0, y0) = (x0 as usize, y0 as usize);
+    if stride > MAX_STRIDE {
+        return newton_rhs_border(img, width, height, x0 as isize, y0 as isize, w, win, stride, ti, tx, ty);
+    }
+    // Per-position accumulators: element-wise only, no reduction until the end.
+    let (mut ax, mut ay) = ([0f32; MAX_STRIDE], [0f32; MAX_STRIDE]);
+    let (mut j0, mut j1) = ([0f32; MAX_STRIDE + 1], [0f32; MAX_STRIDE + 1]);
+    for r in 0..win {
+        let r0 = &img[(y0 + r) * width + x0..][..stride + 1];
+        let r1 = &img[(y0 + r + 1) * width + x0..][..stride + 1];
+        for ((a, b), (&p, &q)) in j0.iter_mut().zip(j1.iter_mut()).zip(r0.iter().zip(r1)) {
+            *a = f32::from(p);
+            *b = f32::from(q);
+        }
+        let base = r * stride;
+        let (i, gx, gy) = (&ti[base..][..stride], &tx[base..][..stride], &ty[base..][..stride]);
+        for k in 0..stride {
+            let jv = w[0] * j0[k] + w[1] * j0[k + 1] + w[2] * j1[k] + w[3] * j1[k + 1];
+            let e = i[k] - jv;
+            ax[k] += e * gx[k];
+            ay[k] += e * gy[k];
+        }
+    }
+    [ax[..stride].iter().sum(), ay[..stride].iter().sum()]
+}
+
+/// [`newton_rhs`] for windows reaching over the border (mirrored samples).
+#[allow(clippy::too_many_arguments)]
+fn newton_rhs_border(
+    img: &[u8],
+    width: usize,
+    height: usize,
+    x0: isize,
+    y0: isize,
+    w: [f32; 4],
+    win: usize,
+    stride: usize,
+    ti: &[f32],
+    tx: &[f32],
+    ty: &[f32],
+) -> [f32; 2] {
+    let (mut bx, mut by) = (0f32, 0f32);
+    for r in 0..win {
+        let ya = clamp_idx(y0 + r as isize, height) * width;
+        let yb = clamp_idx(y0 + r as isize + 1, height) * width;
+        for j in 0..win {
+            let xa = clamp_idx(x0 + j as isize, width);
+            let xb = clamp_idx(x0 + j as isize + 1, width);
+            let k = r * stride + j;
+            let jv = w[0] * f32::from(img[ya + xa])
+                + w[1] * f32::from(img[ya + xb])
+                + w[2] * f32::from(img[yb + xa])
+                + w[3] * f32::from(img[yb + xb]);
+            let e = ti[k] - jv;
+            bx += e * tx[k];
+            by += e * ty[k];
+        }
+    }
+    [bx, by]
+}
+
+/// Mean of the next window and mean absolute difference to the template
+/// (gain applied): for the gain estimate and the reported error.
+#[allow(clippy::too_many_arguments)]
+fn window_stats(
+    img: &[u8],
+    width: usize,
+    height: usize,
+    x0: isize,
+    y0: isize,
+    w: [f32; 4],
+    win: usize,
+    stride: usize,
+    ti: &[f32],
+    gain: f32,
+) -> (f32, f32) {
+    let (mut sj, mut sa) = (0f32, 0f32);
+    let n = (win * win) as f32;
+    if x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height {
         let (x0, y0) = (x0 as usize, y0 as usize);
         for r in 0..win {
             let r0 = &img[(y0 + r) * width + x0..][..win + 1];
             let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
-            let (i, gx, gy) = (&ti[r * win..][..win], &tx[r * win..][..win], &ty[r * win..][..win]);
-            let (mut sx, mut sy, mut se, mut sj, mut sa) = (0f32, 0f32, 0f32, 0f32, 0f32);
+            let t = &ti[r * stride..][..win];
             for j in 0..win {
                 let jv = w[0] * f32::from(r0[j])
                     + w[1] * f32::from(r0[j + 1])
                     + w[2] * f32::from(r1[j])
-                    + w[3] * f32::from(r1[j + 1])
-                    + bias;
-                let e = i[j] - jv;
-                sx += e * gx[j];
-                sy += e * gy[j];
-                se += e;
+                    + w[3] * f32::from(r1[j + 1]);
                 sj += jv;
-                sa += e.abs();
+                sa += (t[j] - gain * jv).abs();
             }
-            bx += sx;
-            by += sy;
-            be += se;
-            bj += sj;
-            ba += sa;
         }
-    } else {
-        for r in 0..win {
-            let ya = clamp_idx(y0 + r as isize, height) * width;
-            let yb = clamp_idx(y0 + r as isize + 1, height) * width;
-            for j in 0..win {
-                let xa = clamp_idx(x0 + j as isize, width);
-                let xb = clamp_idx(x0 + j as isize + 1, width);
-                let k = r * win + j;
-                let jv = w[0] * f32::from(img[ya + xa])
-                    + w[1] * f32::from(img[ya + xb])
-                    + w[2] * f32::from(img[yb + xa])
-                    + w[3] * f32::from(img[yb + xb])
-                    + bias;
-                let e = ti[k] - jv;
-                bx += e * tx[k];
-                by += e * ty[k];
-                be += e;
-                bj += jv;
-                ba += e.abs();
-            }
+        return (sj / n, sa / n);
+    }
+    for r in 0..win {
+        let ya = clamp_idx(y0 + r as isize, height) * width;
+        let yb = clamp_idx(y0 + r as isize + 1, height) * width;
+        for j in 0..win {
+            let xa = clamp_idx(x0 + j as isize, width);
+            let xb = clamp_idx(x0 + j as isize + 1, width);
+            let jv = w[0] * f32::from(img[ya + xa])
+                + w[1] * f32::from(img[ya + xb])
+                + w[2] * f32::from(img[yb + xa])
+                + w[3] * f32::from(img[yb + xb]);
+            sj += jv;
+            sa += (ti[r * stride + j] - gain * jv).abs();
         }
     }
-    [bx, by, be, bj, ba]
+    (sj / n, sa / n)
 }
 
 impl Tracker {
@@ -276,7 +358,7 @@ impl Tracker {
         if params.max_iterations == 0 || params.epsilon.is_nan() || params.epsilon < 0.0 {
             return Err(VisionError::BadParameter("LK iterations and epsilon"));
         }
-        let n = params.window * params.window;
+        let n = params.window * params.window.next_multiple_of(LANES);
         Ok(Self {
             params,
             ti: vec![0.0; n],
@@ -362,6 +444,7 @@ impl Tracker {
         }
         let half = (self.params.window / 2) as f32;
         let win = self.params.window;
+        let stride = win.next_multiple_of(LANES);
         let area = (win * win) as f32;
         // Flow carried down the levels, in level-0 pixels.
         let mut flow = [guess[0] - p0[0], guess[1] - p0[1]];
@@ -382,10 +465,10 @@ impl Tracker {
             }
             let tw = weights(pp[0] - half - px0, pp[1] - half - py0);
             let (ix0, iy0) = (px0 as isize, py0 as isize);
-            sample_u8(&lp.img, w, h, ix0, iy0, tw, win, &mut self.ti);
+            sample_u8(&lp.img, w, h, ix0, iy0, tw, win, stride, &mut self.ti);
             // Scharr is 32x the unit gradient.
-            sample_i16(&lp.gx, w, h, ix0, iy0, tw, win, 1.0 / 32.0, &mut self.tx);
-            sample_i16(&lp.gy, w, h, ix0, iy0, tw, win, 1.0 / 32.0, &mut self.ty);
+            sample_i16(&lp.gx, w, h, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.tx);
+            sample_i16(&lp.gy, w, h, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.ty);
             let (mut a11, mut a12, mut a22) = (0f32, 0f32, 0f32);
             for (&gx, &gy) in self.tx.iter().zip(self.ty.iter()) {
                 a11 += gx * gx;
@@ -403,8 +486,8 @@ impl Tracker {
                 continue;
             }
             let inv = 1.0 / det;
-            let sum_i: f32 = self.ti.iter().sum();
-            let (mut gain, mut bias) = (1.0f32, 0.0f32);
+            let mean_i: f32 = self.ti.iter().sum::<f32>() / area;
+            let mut gain = 1.0f32;
             let mut prev_delta = [0f32; 2];
             status = LkStatus::NotConverged;
             for it in 0..self.params.max_iterations {
@@ -417,7 +500,15 @@ impl Tracker {
                     break;
                 }
                 let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
-                let [bx, by, _be, bj, _ba] = mismatch(
+                if self.params.gain {
+                    // Photometric model J' = gain J, gain from the window means.
+                    let (mean_j, _) =
+                        window_stats(&ln.img, w, h, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, 1.0);
+                    if mean_j > 1.0 {
+                        gain = (mean_i / mean_j).clamp(0.5, 2.0);
+                    }
+                }
+                let [bx, by] = newton_rhs(
                     &ln.img,
                     w,
                     h,
@@ -425,21 +516,12 @@ impl Tracker {
                     qy0 as isize,
                     nw,
                     win,
+                    stride,
                     &self.ti,
                     &self.tx,
                     &self.ty,
                     gain,
-                    bias,
                 );
-                if self.params.gain {
-                    // Photometric model J' = gain J, gain from the window means.
-                    let mean_j = (bj - bias * area) / (gain * area);
-                    let mean_i = sum_i / area;
-                    if mean_j > 1.0 {
-                        gain = (mean_i / mean_j).clamp(0.5, 2.0);
-                        bias = 0.0;
-                    }
-                }
                 let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
                 q = [q[0] + d[0], q[1] + d[1]];
                 if d[0] * d[0] + d[1] * d[1] <= self.params.epsilon * self.params.epsilon {
@@ -462,21 +544,7 @@ impl Tracker {
             if level == 0 {
                 let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
                 let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
-                let r = mismatch(
-                    &ln.img,
-                    w,
-                    h,
-                    qx0 as isize,
-                    qy0 as isize,
-                    nw,
-                    win,
-                    &self.ti,
-                    &self.tx,
-                    &self.ty,
-                    gain,
-                    bias,
-                );
-                err = r[4] / area;
+                err = window_stats(&ln.img, w, h, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, gain).1;
             }
         }
         ([p0[0] + flow[0], p0[1] + flow[1]], status, err)

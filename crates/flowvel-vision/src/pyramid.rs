@@ -57,7 +57,7 @@ impl Pyramid {
             levels.push(Level::new(nw, nh));
             (w, h) = (nw, nh);
         }
-        Ok(Self { levels, tmp: vec![0; height * width], row: vec![0; width + 2], prefilter: false })
+        Ok(Self { levels, tmp: vec![0; height * width], row: vec![0; 2 * width], prefilter: false })
     }
 
     /// Smooths level 0 with a 3x3 binomial (1 2 1)^2/16 before anything else
@@ -209,31 +209,32 @@ fn hsum_edge(s: &[u8], x: usize) -> u16 {
 }
 
 /// Scharr gradients with reflect-101 borders (as OpenCV's LK derivatives),
-/// separably: gx is the central difference of the vertical (3 10 3)
-/// smoothing, gy the central difference of rows smoothed horizontally.
+/// separably and branch-free in the interior: gx is the central difference
+/// of the vertical (3 10 3) smoothing, gy the (3 10 3) horizontal smoothing
+/// of the difference of the rows below and above.
 fn scharr(l: &mut Level, row: &mut [i16]) {
     let (w, h) = (l.width, l.height);
+    let (v, d) = row.split_at_mut(w.min(row.len() / 2));
     for y in 0..h {
         let up = &l.img[reflect(y as isize - 1, h) * w..][..w];
         let mid = &l.img[y * w..][..w];
         let dn = &l.img[reflect(y as isize + 1, h) * w..][..w];
-        // Vertical smoothing into row[1..=w], mirrored at both ends.
-        for (i, ((&a, &b), &c)) in up.iter().zip(mid).zip(dn).enumerate() {
-            row[i + 1] = 3 * i16::from(a) + 10 * i16::from(b) + 3 * i16::from(c);
+        for ((((vv, dd), &a), &b), &c) in v.iter_mut().zip(d.iter_mut()).zip(up).zip(mid).zip(dn) {
+            *vv = 3 * i16::from(a) + 10 * i16::from(b) + 3 * i16::from(c);
+            *dd = i16::from(c) - i16::from(a);
         }
-        row[0] = row[2.min(w)];
-        row[w + 1] = row[w.saturating_sub(1).max(1)];
         let gx = &mut l.gx[y * w..(y + 1) * w];
-        for (i, g) in gx.iter_mut().enumerate() {
-            *g = row[i + 2] - row[i];
-        }
-        // gy: (3 10 3) horizontally on the rows below minus above.
         let gy = &mut l.gy[y * w..(y + 1) * w];
-        for (i, g) in gy.iter_mut().enumerate() {
-            let (il, ir) = (reflect(i as isize - 1, w), reflect(i as isize + 1, w));
-            let below = 3 * i16::from(dn[il]) + 10 * i16::from(dn[i]) + 3 * i16::from(dn[ir]);
-            let above = 3 * i16::from(up[il]) + 10 * i16::from(up[i]) + 3 * i16::from(up[ir]);
-            *g = below - above;
+        // Mirrored ends: the neighbour on both sides is the same pixel.
+        gx[0] = 0;
+        gx[w - 1] = 0;
+        gy[0] = 10 * d[0] + 6 * d[1];
+        gy[w - 1] = 10 * d[w - 1] + 6 * d[w - 2];
+        for (g, (a, c)) in gx[1..w - 1].iter_mut().zip(v[..w - 2].iter().zip(&v[2..w])) {
+            *g = c - a;
+        }
+        for (g, ((a, b), c)) in gy[1..w - 1].iter_mut().zip(d[..w - 2].iter().zip(&d[1..w - 1]).zip(&d[2..w])) {
+            *g = 3 * a + 10 * b + 3 * c;
         }
     }
 }

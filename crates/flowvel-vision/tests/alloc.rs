@@ -1,0 +1,70 @@
+//! The front end allocates nothing per frame once warmed up.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use flowvel_vision::features::{FeatureSet, FeatureSetParams};
+use flowvel_vision::{GrayImage, LkParams};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn feature_set_steady_state_allocates_nothing() {
+    let (w, h) = (320, 240);
+    // Frames moving right by 4 px each, so features leave and top-ups run.
+    let frames: Vec<GrayImage> = (0..12)
+        .map(|k| {
+            GrayImage::from_fn(w, h, |x, y| {
+                let (x, y) = (x as f64 + 4.0 * k as f64, y as f64);
+                (128.0
+                    + 40.0 * (x * 0.21).sin() * (y * 0.17).cos()
+                    + 30.0 * (x * 0.05 + y * 0.11).sin()
+                    + 20.0 * ((x * 0.43).sin() * (y * 0.37).sin())) as u8
+            })
+        })
+        .collect();
+    let params = FeatureSetParams {
+        max_features: 80,
+        lk: LkParams { forward_backward: Some(1.0), ..LkParams::default() },
+        ..FeatureSetParams::default()
+    };
+    let mut fs = FeatureSet::new(w, h, params).unwrap();
+    let step = |fs: &mut FeatureSet, img: &GrayImage| {
+        fs.load_frame(&img.view()).unwrap();
+        let n = fs.track(|p| p).unwrap().len();
+        fs.top_up(80).unwrap();
+        fs.advance();
+        n
+    };
+    for f in &frames[..3] {
+        step(&mut fs, f);
+    }
+    let before = ALLOCS.load(Ordering::SeqCst);
+    let mut tracked = 0;
+    for f in &frames[3..] {
+        tracked += step(&mut fs, f);
+    }
+    let after = ALLOCS.load(Ordering::SeqCst);
+    assert!(tracked > 100, "the test must track something: {tracked}");
+    assert_eq!(after - before, 0, "allocations per frame in the steady state");
+}
