@@ -126,8 +126,8 @@ impl Detector {
             }
             for dy in 0..b {
                 let sy = (y + dy).saturating_sub(rad).min(h - 1);
-                let gx = &l.gx[sy * w + cx0..sy * w + cx1];
-                let gy = &l.gy[sy * w + cx0..sy * w + cx1];
+                let gx = &l.gx_row(sy)[cx0..cx1];
+                let gy = &l.gy_row(sy)[cx0..cx1];
                 let [pa, pb, pc] = &mut self.prod;
                 for (((a, bb), c), (&u, &v)) in
                     pa[..span].iter_mut().zip(pb[..span].iter_mut()).zip(pc[..span].iter_mut()).zip(gx.iter().zip(gy))
@@ -335,7 +335,7 @@ mod tests {
         let mut d = Detector::new(96, 72, ShiTomasiParams::default(), 200).unwrap();
         let mut out = Vec::new();
         d.detect(l, &[], &[], 100, &mut out).unwrap();
-        let want = reference::min_eigen(&l.gx, &l.gy, 96, 72, 3);
+        let want = reference::min_eigen(&l.tight_gx(), &l.tight_gy(), 96, 72, 3);
         for (i, (a, b)) in d.score().iter().zip(&want).enumerate() {
             assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "pixel {i}: {a} vs {b}");
         }

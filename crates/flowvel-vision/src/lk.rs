@@ -8,7 +8,7 @@
 //! contiguous rows; the compiler vectorises them. Windows reaching over the
 //! border fall back to clamped (replicated) sampling.
 
-use crate::pyramid::{Level, Pyramid};
+use crate::pyramid::{Level, Pyramid, PAD};
 use crate::VisionError;
 
 /// Tracker settings. `Default` is OpenCV's calcOpticalFlowPyrLK default
@@ -90,12 +90,44 @@ fn weights(fx: f32, fy: f32) -> [f32; 4] {
     [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy]
 }
 
-/// Image samples outside the frame mirror it (reflect-101, as OpenCV pads).
+/// Lanes the window rows are padded to (zero gradient in the padding).
+const LANES: usize = 8;
+/// Widest padded row the vectorised step handles (windows up to 63 px).
+const MAX_STRIDE: usize = 64;
+
+/// One plane of a padded pyramid level.
+#[derive(Clone, Copy)]
+struct Plane<'a, T> {
+    data: &'a [T],
+    pitch: usize,
+    origin: usize,
+    w: usize,
+    h: usize,
+}
+
+impl<'a, T: Copy> Plane<'a, T> {
+    fn new(data: &'a [T], l: &Level) -> Self {
+        Self { data, pitch: l.pitch, origin: l.origin(), w: l.width, h: l.height }
+    }
+
+    /// Index of (x0, y0) when the `cols x rows` block starting there lies in
+    /// the padded buffer: the fast path, no per-pixel border handling.
+    #[inline]
+    fn fast(&self, x0: isize, y0: isize, cols: usize, rows: usize) -> Option<usize> {
+        let pad = PAD as isize;
+        let ok = x0 >= -pad
+            && y0 >= -pad
+            && x0 + cols as isize <= self.w as isize + pad
+            && y0 + rows as isize <= self.h as isize + pad;
+        ok.then(|| (self.origin as isize + y0 * self.pitch as isize + x0) as usize)
+    }
+}
+
+/// Image sample far outside the frame: mirrored (reflect-101), as the border.
 #[inline]
 fn clamp_idx(i: isize, n: usize) -> usize {
     let n = n as isize;
     let mut i = i;
-    // A window reaches at most its own size outside: one or two reflections suffice.
     for _ in 0..4 {
         if i < 0 {
             i = -i;
@@ -108,75 +140,28 @@ fn clamp_idx(i: isize, n: usize) -> usize {
     i.clamp(0, n - 1) as usize
 }
 
-/// Gradient samples outside the frame are zero (OpenCV pads derivatives
-/// with a constant 0), so pixels beyond the border add nothing to G and b.
 #[inline]
-fn grad_at(img: &[i16], width: usize, height: usize, x: isize, y: isize) -> f32 {
-    if x < 0 || y < 0 || x >= width as isize || y >= height as isize {
+fn img_at(p: &Plane<'_, u8>, x: isize, y: isize) -> f32 {
+    f32::from(p.data[p.origin + clamp_idx(y, p.h) * p.pitch + clamp_idx(x, p.w)])
+}
+
+/// Gradients outside the frame are zero (OpenCV pads derivatives with 0),
+/// so pixels beyond the border add nothing to G and b.
+#[inline]
+fn grad_at(p: &Plane<'_, i16>, x: isize, y: isize) -> f32 {
+    if x < 0 || y < 0 || x >= p.w as isize || y >= p.h as isize {
         0.0
     } else {
-        f32::from(img[y as usize * width + x as usize])
+        f32::from(p.data[p.origin + y as usize * p.pitch + x as usize])
     }
 }
 
-/// Lanes of the accumulators: window rows are padded to a multiple of this
-/// (zero gradient in the padding), so the hot loop runs on whole vectors.
-const LANES: usize = 8;
-/// Widest padded row the vectorised step handles (windows up to 63 px).
-const MAX_STRIDE: usize = 64;
-
-/// Samples a `win x win` window whose top-left pixel is at (x0, y0) with
-/// weights `w` from a u8 image into `out` (f32), rows `stride` apart; the
-/// padding of each row is left as it is (zero).
+/// Samples the `win x win` window with top-left pixel (x0, y0) and bilinear
+/// weights `w` into `out` (rows `stride` apart, padding left zero), scaled.
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn sample_u8(
-    img: &[u8],
-    width: usize,
-    height: usize,
-    x0: isize,
-    y0: isize,
-    w: [f32; 4],
-    win: usize,
-    stride: usize,
-    out: &mut [f32],
-) {
-    let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height;
-    if inside {
-        let (x0, y0) = (x0 as usize, y0 as usize);
-        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            let r0 = &img[(y0 + r) * width + x0..][..win + 1];
-            let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
-            for (j, v) in o.iter_mut().enumerate() {
-                *v = w[0] * f32::from(r0[j])
-                    + w[1] * f32::from(r0[j + 1])
-                    + w[2] * f32::from(r1[j])
-                    + w[3] * f32::from(r1[j + 1]);
-            }
-        }
-    } else {
-        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            let ya = clamp_idx(y0 + r as isize, height) * width;
-            let yb = clamp_idx(y0 + r as isize + 1, height) * width;
-            for (j, v) in o.iter_mut().enumerate() {
-                let xa = clamp_idx(x0 + j as isize, width);
-                let xb = clamp_idx(x0 + j as isize + 1, width);
-                *v = w[0] * f32::from(img[ya + xa])
-                    + w[1] * f32::from(img[ya + xb])
-                    + w[2] * f32::from(img[yb + xa])
-                    + w[3] * f32::from(img[yb + xb]);
-            }
-        }
-    }
-}
-
-/// As [`sample_u8`] for an i16 gradient image, scaled by `scale`.
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn sample_i16(
-    img: &[i16],
-    width: usize,
-    height: usize,
+fn sample<T: Copy + Into<f32>>(
+    p: &Plane<'_, T>,
     x0: isize,
     y0: isize,
     w: [f32; 4],
@@ -184,19 +169,15 @@ fn sample_i16(
     stride: usize,
     scale: f32,
     out: &mut [f32],
+    border: fn(&Plane<'_, T>, isize, isize) -> f32,
 ) {
     let w = [w[0] * scale, w[1] * scale, w[2] * scale, w[3] * scale];
-    let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height;
-    if inside {
-        let (x0, y0) = (x0 as usize, y0 as usize);
+    if let Some(base) = p.fast(x0, y0, win + 1, win + 1) {
         for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            let r0 = &img[(y0 + r) * width + x0..][..win + 1];
-            let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
+            let r0 = &p.data[base + r * p.pitch..][..win + 1];
+            let r1 = &p.data[base + (r + 1) * p.pitch..][..win + 1];
             for (j, v) in o.iter_mut().enumerate() {
-                *v = w[0] * f32::from(r0[j])
-                    + w[1] * f32::from(r0[j + 1])
-                    + w[2] * f32::from(r1[j])
-                    + w[3] * f32::from(r1[j + 1]);
+                *v = w[0] * r0[j].into() + w[1] * r0[j + 1].into() + w[2] * r1[j].into() + w[3] * r1[j + 1].into();
             }
         }
     } else {
@@ -204,24 +185,22 @@ fn sample_i16(
             let (ya, yb) = (y0 + r as isize, y0 + r as isize + 1);
             for (j, v) in o.iter_mut().enumerate() {
                 let (xa, xb) = (x0 + j as isize, x0 + j as isize + 1);
-                *v = w[0] * grad_at(img, width, height, xa, ya)
-                    + w[1] * grad_at(img, width, height, xb, ya)
-                    + w[2] * grad_at(img, width, height, xa, yb)
-                    + w[3] * grad_at(img, width, height, xb, yb);
+                *v = w[0] * border(p, xa, ya)
+                    + w[1] * border(p, xb, ya)
+                    + w[2] * border(p, xa, yb)
+                    + w[3] * border(p, xb, yb);
             }
         }
     }
 }
 
 /// The right-hand side of the Newton step, `b = sum (I - gain J) grad I`,
-/// with the next image sampled on the fly. Eight independent lane sums per
-/// quantity let the compiler vectorise without reassociating floats.
+/// the next image sampled on the fly. Per-position accumulators keep the
+/// loop element-wise so the compiler vectorises it.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn newton_rhs(
-    img: &[u8],
-    width: usize,
-    height: usize,
+    p: &Plane<'_, u8>,
     x0: isize,
     y0: isize,
     w: [f32; 4],
@@ -233,26 +212,35 @@ fn newton_rhs(
     gain: f32,
 ) -> [f32; 2] {
     let w = [w[0] * gain, w[1] * gain, w[2] * gain, w[3] * gain];
-    let inside = x0 >= 0 && y0 >= 0 && (x0 as usize) + stride < width && (y0 as usize) + win < height;
-    if !inside {
-        return newton_rhs_border(img, width, height, x0, y0, w, win, stride, ti, tx, ty);
-    }
-    let (x0, y0) = (x0 as usize, y0 as usize);
-    if stride > MAX_STRIDE {
-        return newton_rhs_border(img, width, height, x0 as isize, y0 as isize, w, win, stride, ti, tx, ty);
-    }
-    // Per-position accumulators: element-wise only, no reduction until the end.
+    let Some(base) = p.fast(x0, y0, stride + 1, win + 1).filter(|_| stride <= MAX_STRIDE) else {
+        let (mut bx, mut by) = (0f32, 0f32);
+        for r in 0..win {
+            let (ya, yb) = (y0 + r as isize, y0 + r as isize + 1);
+            for j in 0..win {
+                let (xa, xb) = (x0 + j as isize, x0 + j as isize + 1);
+                let k = r * stride + j;
+                let jv = w[0] * img_at(p, xa, ya)
+                    + w[1] * img_at(p, xb, ya)
+                    + w[2] * img_at(p, xa, yb)
+                    + w[3] * img_at(p, xb, yb);
+                let e = ti[k] - jv;
+                bx += e * tx[k];
+                by += e * ty[k];
+            }
+        }
+        return [bx, by];
+    };
     let (mut ax, mut ay) = ([0f32; MAX_STRIDE], [0f32; MAX_STRIDE]);
     let (mut j0, mut j1) = ([0f32; MAX_STRIDE + 1], [0f32; MAX_STRIDE + 1]);
     for r in 0..win {
-        let r0 = &img[(y0 + r) * width + x0..][..stride + 1];
-        let r1 = &img[(y0 + r + 1) * width + x0..][..stride + 1];
-        for ((a, b), (&p, &q)) in j0.iter_mut().zip(j1.iter_mut()).zip(r0.iter().zip(r1)) {
-            *a = f32::from(p);
-            *b = f32::from(q);
+        let r0 = &p.data[base + r * p.pitch..][..stride + 1];
+        let r1 = &p.data[base + (r + 1) * p.pitch..][..stride + 1];
+        for ((a, b), (&u, &v)) in j0.iter_mut().zip(j1.iter_mut()).zip(r0.iter().zip(r1)) {
+            *a = f32::from(u);
+            *b = f32::from(v);
         }
-        let base = r * stride;
-        let (i, gx, gy) = (&ti[base..][..stride], &tx[base..][..stride], &ty[base..][..stride]);
+        let k0 = r * stride;
+        let (i, gx, gy) = (&ti[k0..][..stride], &tx[k0..][..stride], &ty[k0..][..stride]);
         for k in 0..stride {
             let jv = w[0] * j0[k] + w[1] * j0[k + 1] + w[2] * j1[k] + w[3] * j1[k + 1];
             let e = i[k] - jv;
@@ -263,48 +251,11 @@ fn newton_rhs(
     [ax[..stride].iter().sum(), ay[..stride].iter().sum()]
 }
 
-/// [`newton_rhs`] for windows reaching over the border (mirrored samples).
-#[allow(clippy::too_many_arguments)]
-fn newton_rhs_border(
-    img: &[u8],
-    width: usize,
-    height: usize,
-    x0: isize,
-    y0: isize,
-    w: [f32; 4],
-    win: usize,
-    stride: usize,
-    ti: &[f32],
-    tx: &[f32],
-    ty: &[f32],
-) -> [f32; 2] {
-    let (mut bx, mut by) = (0f32, 0f32);
-    for r in 0..win {
-        let ya = clamp_idx(y0 + r as isize, height) * width;
-        let yb = clamp_idx(y0 + r as isize + 1, height) * width;
-        for j in 0..win {
-            let xa = clamp_idx(x0 + j as isize, width);
-            let xb = clamp_idx(x0 + j as isize + 1, width);
-            let k = r * stride + j;
-            let jv = w[0] * f32::from(img[ya + xa])
-                + w[1] * f32::from(img[ya + xb])
-                + w[2] * f32::from(img[yb + xa])
-                + w[3] * f32::from(img[yb + xb]);
-            let e = ti[k] - jv;
-            bx += e * tx[k];
-            by += e * ty[k];
-        }
-    }
-    [bx, by]
-}
-
 /// Mean of the next window and mean absolute difference to the template
 /// (gain applied): for the gain estimate and the reported error.
 #[allow(clippy::too_many_arguments)]
 fn window_stats(
-    img: &[u8],
-    width: usize,
-    height: usize,
+    p: &Plane<'_, u8>,
     x0: isize,
     y0: isize,
     w: [f32; 4],
@@ -315,11 +266,10 @@ fn window_stats(
 ) -> (f32, f32) {
     let (mut sj, mut sa) = (0f32, 0f32);
     let n = (win * win) as f32;
-    if x0 >= 0 && y0 >= 0 && (x0 as usize) + win < width && (y0 as usize) + win < height {
-        let (x0, y0) = (x0 as usize, y0 as usize);
+    if let Some(base) = p.fast(x0, y0, win + 1, win + 1) {
         for r in 0..win {
-            let r0 = &img[(y0 + r) * width + x0..][..win + 1];
-            let r1 = &img[(y0 + r + 1) * width + x0..][..win + 1];
+            let r0 = &p.data[base + r * p.pitch..][..win + 1];
+            let r1 = &p.data[base + (r + 1) * p.pitch..][..win + 1];
             let t = &ti[r * stride..][..win];
             for j in 0..win {
                 let jv = w[0] * f32::from(r0[j])
@@ -333,15 +283,22 @@ fn window_stats(
         return (sj / n, sa / n);
     }
     for r in 0..win {
-        let ya = clamp_idx(y0 + r as isize, height) * width;
-        let yb = clamp_idx(y0 + r as isize + 1, height) * width;
         for j in 0..win {
-            let xa = clamp_idx(x0 + j as isize, width);
-            let xb = clamp_idx(x0 + j as isize + 1, width);
-            let jv = w[0] * f32::from(img[ya + xa])
-                + w[1] * f32::from(img[ya + xb])
-                + w[2] * f32::from(img[yb + xa])
-                + w[3] * f32::from(img[yb + xb]);
+            let (xa, ya) = (x0 + j as isize, y0 + r as isize);
+            let jv = match p.fast(xa, ya, 2, 2) {
+                Some(b) => {
+                    w[0] * f32::from(p.data[b])
+                        + w[1] * f32::from(p.data[b + 1])
+                        + w[2] * f32::from(p.data[b + p.pitch])
+                        + w[3] * f32::from(p.data[b + p.pitch + 1])
+                }
+                None => {
+                    w[0] * img_at(p, xa, ya)
+                        + w[1] * img_at(p, xa + 1, ya)
+                        + w[2] * img_at(p, xa, ya + 1)
+                        + w[3] * img_at(p, xa + 1, ya + 1)
+                }
+            };
             sj += jv;
             sa += (ti[r * stride + j] - gain * jv).abs();
         }
@@ -465,16 +422,22 @@ impl Tracker {
             }
             let tw = weights(pp[0] - half - px0, pp[1] - half - py0);
             let (ix0, iy0) = (px0 as isize, py0 as isize);
-            sample_u8(&lp.img, w, h, ix0, iy0, tw, win, stride, &mut self.ti);
+            let (pimg, pgx, pgy) = (Plane::new(&lp.img, lp), Plane::new(&lp.gx, lp), Plane::new(&lp.gy, lp));
+            let nimg = Plane::new(&ln.img, ln);
+            sample(&pimg, ix0, iy0, tw, win, stride, 1.0, &mut self.ti, img_at);
             // Scharr is 32x the unit gradient.
-            sample_i16(&lp.gx, w, h, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.tx);
-            sample_i16(&lp.gy, w, h, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.ty);
-            let (mut a11, mut a12, mut a22) = (0f32, 0f32, 0f32);
-            for (&gx, &gy) in self.tx.iter().zip(self.ty.iter()) {
-                a11 += gx * gx;
-                a12 += gx * gy;
-                a22 += gy * gy;
+            sample(&pgx, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.tx, grad_at);
+            sample(&pgy, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.ty, grad_at);
+            // G in eight lanes (the rows are padded to a multiple of eight).
+            let (mut l11, mut l12, mut l22) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+            for (gx, gy) in self.tx.chunks_exact(LANES).zip(self.ty.chunks_exact(LANES)) {
+                for k in 0..LANES {
+                    l11[k] += gx[k] * gx[k];
+                    l12[k] += gx[k] * gy[k];
+                    l22[k] += gy[k] * gy[k];
+                }
             }
+            let (a11, a12, a22): (f32, f32, f32) = (l11.iter().sum(), l12.iter().sum(), l22.iter().sum());
             let det = a11 * a22 - a12 * a12;
             // OpenCV's normalisation: G of Scharr (32x) gradients scaled by 2^-20,
             // i.e. our unit-gradient G / 1024, per window pixel.
@@ -486,7 +449,7 @@ impl Tracker {
                 continue;
             }
             let inv = 1.0 / det;
-            let mean_i: f32 = self.ti.iter().sum::<f32>() / area;
+            let mean_i: f32 = if self.params.gain { self.ti.iter().sum::<f32>() / area } else { 0.0 };
             let mut gain = 1.0f32;
             let mut prev_delta = [0f32; 2];
             status = LkStatus::NotConverged;
@@ -502,26 +465,13 @@ impl Tracker {
                 let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
                 if self.params.gain {
                     // Photometric model J' = gain J, gain from the window means.
-                    let (mean_j, _) =
-                        window_stats(&ln.img, w, h, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, 1.0);
+                    let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, 1.0);
                     if mean_j > 1.0 {
                         gain = (mean_i / mean_j).clamp(0.5, 2.0);
                     }
                 }
-                let [bx, by] = newton_rhs(
-                    &ln.img,
-                    w,
-                    h,
-                    qx0 as isize,
-                    qy0 as isize,
-                    nw,
-                    win,
-                    stride,
-                    &self.ti,
-                    &self.tx,
-                    &self.ty,
-                    gain,
-                );
+                let [bx, by] =
+                    newton_rhs(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, &self.tx, &self.ty, gain);
                 let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
                 q = [q[0] + d[0], q[1] + d[1]];
                 if d[0] * d[0] + d[1] * d[1] <= self.params.epsilon * self.params.epsilon {
@@ -544,7 +494,7 @@ impl Tracker {
             if level == 0 {
                 let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
                 let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
-                err = window_stats(&ln.img, w, h, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, gain).1;
+                err = window_stats(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, gain).1;
             }
         }
         ([p0[0] + flow[0], p0[1] + flow[1]], status, err)

@@ -11,11 +11,19 @@
 
 use crate::{GrayView, VisionError};
 
-/// One level: image and gradients, tightly packed, `w * h` each.
+/// Border kept around every level, pixels: the image mirrored (reflect-101)
+/// and the gradients zero, as OpenCV pads its pyramids. Windows up to this
+/// far outside read memory directly instead of taking a per-pixel border path.
+pub const PAD: usize = 32;
+
+/// One level: image and gradients, each `(width + 2 PAD) x (height + 2 PAD)`
+/// with the logical pixel (0, 0) at `origin()`.
 #[derive(Debug, Clone)]
 pub struct Level {
     pub width: usize,
     pub height: usize,
+    /// Row pitch of the padded buffers.
+    pub pitch: usize,
     pub img: Vec<u8>,
     pub gx: Vec<i16>,
     pub gy: Vec<i16>,
@@ -23,8 +31,84 @@ pub struct Level {
 
 impl Level {
     fn new(width: usize, height: usize) -> Self {
-        let n = width * height;
-        Self { width, height, img: vec![0; n], gx: vec![0; n], gy: vec![0; n] }
+        let pitch = width + 2 * PAD;
+        let n = pitch * (height + 2 * PAD);
+        Self { width, height, pitch, img: vec![0; n], gx: vec![0; n], gy: vec![0; n] }
+    }
+
+    /// Index of logical pixel (0, 0) in the padded buffers.
+    #[inline]
+    pub fn origin(&self) -> usize {
+        PAD * self.pitch + PAD
+    }
+
+    /// Logical row `y` of the image.
+    #[inline]
+    pub fn row(&self, y: usize) -> &[u8] {
+        let o = self.origin() + y * self.pitch;
+        &self.img[o..o + self.width]
+    }
+
+    #[inline]
+    pub fn gx_row(&self, y: usize) -> &[i16] {
+        let o = self.origin() + y * self.pitch;
+        &self.gx[o..o + self.width]
+    }
+
+    #[inline]
+    pub fn gy_row(&self, y: usize) -> &[i16] {
+        let o = self.origin() + y * self.pitch;
+        &self.gy[o..o + self.width]
+    }
+
+    fn row_mut(&mut self, y: usize) -> &mut [u8] {
+        let (o, w) = (self.origin() + y * self.pitch, self.width);
+        &mut self.img[o..o + w]
+    }
+
+    /// The image without its border (tests, tools).
+    pub fn tight_img(&self) -> Vec<u8> {
+        (0..self.height).flat_map(|y| self.row(y).iter().copied()).collect()
+    }
+
+    pub fn tight_gx(&self) -> Vec<i16> {
+        (0..self.height).flat_map(|y| self.gx_row(y).iter().copied()).collect()
+    }
+
+    pub fn tight_gy(&self) -> Vec<i16> {
+        (0..self.height).flat_map(|y| self.gy_row(y).iter().copied()).collect()
+    }
+
+    /// Mirrors the image into the border (reflect-101); gradients stay zero there.
+    fn fill_border(&mut self) {
+        let (w, h, p) = (self.width, self.height, self.pitch);
+        let o = self.origin();
+        for y in 0..h {
+            let r = o + y * p;
+            if w > PAD {
+                // Reflect-101 without index arithmetic: x = -k mirrors k, w-1+k mirrors w-1-k.
+                let (left, rest) = self.img[r - PAD..r + w + PAD].split_at_mut(PAD);
+                for (k, d) in left.iter_mut().rev().enumerate() {
+                    *d = rest[k + 1];
+                }
+                let (body, right) = rest.split_at_mut(w);
+                for (k, d) in right.iter_mut().enumerate() {
+                    *d = body[w - 2 - k];
+                }
+            } else {
+                for k in 1..=PAD {
+                    self.img[r - k] = self.img[r + reflect(-(k as isize), w)];
+                    self.img[r + w - 1 + k] = self.img[r + reflect((w - 1 + k) as isize, w)];
+                }
+            }
+        }
+        for k in 1..=PAD {
+            let (src_top, src_bot) = (reflect(-(k as isize), h), reflect((h - 1 + k) as isize, h));
+            let (dt, st) = ((PAD - k) * p, (PAD + src_top) * p);
+            self.img.copy_within(st..st + p, dt);
+            let (db, sb) = ((PAD + h - 1 + k) * p, (PAD + src_bot) * p);
+            self.img.copy_within(sb..sb + p, db);
+        }
     }
 }
 
@@ -102,7 +186,7 @@ impl Pyramid {
         } else {
             let l0 = &mut self.levels[0];
             for y in 0..h {
-                l0.img[y * w..(y + 1) * w].copy_from_slice(frame.row(y));
+                l0.row_mut(y).copy_from_slice(frame.row(y));
             }
         }
         for i in 1..self.levels.len() {
@@ -111,6 +195,7 @@ impl Pyramid {
         }
         for l in &mut self.levels {
             scharr(l, &mut self.row);
+            l.fill_border();
         }
         Ok(())
     }
@@ -130,7 +215,7 @@ fn binomial3(frame: &GrayView<'_>, dst: &mut Level, tmp: &mut [u16]) {
     }
     for y in 0..h {
         let (a, c) = (reflect(y as isize - 1, h), reflect(y as isize + 1, h));
-        let out = &mut dst.img[y * w..(y + 1) * w];
+        let out = dst.row_mut(y);
         for (x, o) in out.iter_mut().enumerate() {
             let v = u32::from(tmp[a * w + x]) + 2 * u32::from(tmp[y * w + x]) + u32::from(tmp[c * w + x]);
             *o = ((v + 8) >> 4) as u8;
@@ -158,7 +243,7 @@ fn pyr_down(src: &Level, dst: &mut Level, tmp: &mut [u16]) {
     let (dw, dh) = (dst.width, dst.height);
     // Horizontal pass on every source row into tmp (sh x dw), sums up to 16*255.
     for y in 0..sh {
-        let s = &src.img[y * sw..(y + 1) * sw];
+        let s = src.row(y);
         let t = &mut tmp[y * dw..(y + 1) * dw];
         // Interior: 2x-2 >= 0 and 2x+2 < sw.
         let first = 1usize.min(dw);
@@ -189,7 +274,7 @@ fn pyr_down(src: &Level, dst: &mut Level, tmp: &mut [u16]) {
             &tmp[r[3] * dw..(r[3] + 1) * dw],
             &tmp[r[4] * dw..(r[4] + 1) * dw],
         );
-        let out = &mut dst.img[y * dw..(y + 1) * dw];
+        let out = dst.row_mut(y);
         for (i, o) in out.iter_mut().enumerate() {
             let s = u32::from(a[i]) + 4 * u32::from(b[i]) + 6 * u32::from(m[i]) + 4 * u32::from(d[i]) + u32::from(e[i]);
             *o = ((s + 128) >> 8) as u8;
@@ -213,18 +298,18 @@ fn hsum_edge(s: &[u8], x: usize) -> u16 {
 /// of the vertical (3 10 3) smoothing, gy the (3 10 3) horizontal smoothing
 /// of the difference of the rows below and above.
 fn scharr(l: &mut Level, row: &mut [i16]) {
-    let (w, h) = (l.width, l.height);
+    let (w, h, p, o) = (l.width, l.height, l.pitch, l.origin());
     let (v, d) = row.split_at_mut(w.min(row.len() / 2));
     for y in 0..h {
-        let up = &l.img[reflect(y as isize - 1, h) * w..][..w];
-        let mid = &l.img[y * w..][..w];
-        let dn = &l.img[reflect(y as isize + 1, h) * w..][..w];
+        let up = &l.img[o + reflect(y as isize - 1, h) * p..][..w];
+        let mid = &l.img[o + y * p..][..w];
+        let dn = &l.img[o + reflect(y as isize + 1, h) * p..][..w];
         for ((((vv, dd), &a), &b), &c) in v.iter_mut().zip(d.iter_mut()).zip(up).zip(mid).zip(dn) {
             *vv = 3 * i16::from(a) + 10 * i16::from(b) + 3 * i16::from(c);
             *dd = i16::from(c) - i16::from(a);
         }
-        let gx = &mut l.gx[y * w..(y + 1) * w];
-        let gy = &mut l.gy[y * w..(y + 1) * w];
+        let gx = &mut l.gx[o + y * p..][..w];
+        let gy = &mut l.gy[o + y * p..][..w];
         // Mirrored ends: the neighbour on both sides is the same pixel.
         gx[0] = 0;
         gx[w - 1] = 0;
@@ -265,12 +350,18 @@ mod tests {
                 if i > 0 {
                     let want = reference::pyr_down(&prev);
                     assert_eq!((l.width, l.height), (want.width, want.height));
-                    assert_eq!(l.img, want.data, "level {i} of {w}x{h}");
+                    assert_eq!(l.tight_img(), want.data, "level {i} of {w}x{h}");
                     prev = want;
                 }
                 let (gx, gy) = reference::scharr(&prev);
-                assert_eq!(l.gx, gx, "gx level {i} of {w}x{h}");
-                assert_eq!(l.gy, gy, "gy level {i} of {w}x{h}");
+                assert_eq!(l.tight_gx(), gx, "gx level {i} of {w}x{h}");
+                assert_eq!(l.tight_gy(), gy, "gy level {i} of {w}x{h}");
+                // The border mirrors the image and holds no gradient.
+                let o = l.origin();
+                assert_eq!(l.img[o - 1], l.img[o + 1]);
+                assert_eq!(l.img[o - l.pitch], l.img[o + l.pitch]);
+                assert_eq!(l.gx[o - 1], 0);
+                assert_eq!(l.gy[o - l.pitch], 0);
             }
         }
     }
