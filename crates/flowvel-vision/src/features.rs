@@ -22,6 +22,10 @@ pub struct FeatureSetParams {
     pub grid_rows: usize,
     pub lk: LkParams,
     pub detect: ShiTomasiParams,
+    /// Tracks whose mean absolute window difference exceeds this (grey
+    /// levels, 0..255) are dropped as [`LkStatus::LargeResidual`]: LK itself
+    /// happily "tracks" into a black frame.
+    pub max_residual: f32,
 }
 
 impl Default for FeatureSetParams {
@@ -32,6 +36,7 @@ impl Default for FeatureSetParams {
             grid_rows: 3,
             lk: LkParams::default(),
             detect: ShiTomasiParams::default(),
+            max_residual: 40.0,
         }
     }
 }
@@ -171,6 +176,9 @@ impl FeatureSet {
             // Points whose window centre left the image are lost, as OpenCV's status.
             if st.is_tracked() && !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] <= w - 1.0 && q[1] <= h - 1.0) {
                 st = LkStatus::OutOfImage;
+            }
+            if st.is_tracked() && (self.err[i].is_nan() || self.err[i] > self.params.max_residual) {
+                st = LkStatus::LargeResidual;
             }
             self.tracks.push(Track { id: f.id, age: f.age, prev: f.pos, next: q, status: st, error: self.err[i] });
             if st.is_tracked() {

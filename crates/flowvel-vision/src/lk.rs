@@ -62,6 +62,10 @@ pub enum LkStatus {
     ForwardBackward,
     /// Non-finite input position.
     Invalid,
+    /// Converged, but the window does not match the template (mean absolute
+    /// difference above the feature set's limit): occlusion, a black or
+    /// changed frame.
+    LargeResidual,
 }
 
 impl LkStatus {
