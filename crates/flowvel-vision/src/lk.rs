@@ -31,6 +31,10 @@ pub struct LkParams {
     /// Estimate a gain that matches the next window's mean brightness to
     /// the template's (robust to exposure changes).
     pub gain: bool,
+    /// Stop coarse levels at `epsilon * 2^level` pixels of their own scale
+    /// (the same precision in full-resolution pixels) instead of OpenCV's
+    /// `epsilon` at every level; the finest level is unchanged.
+    pub coarse_epsilon_scaling: bool,
 }
 
 impl Default for LkParams {
@@ -43,6 +47,7 @@ impl Default for LkParams {
             min_eigen: 1e-4,
             forward_backward: None,
             gain: false,
+            coarse_epsilon_scaling: true,
         }
     }
 }
@@ -456,6 +461,13 @@ impl Tracker {
             let mean_i: f32 = if self.params.gain { self.ti.iter().sum::<f32>() / area } else { 0.0 };
             let mut gain = 1.0f32;
             let mut prev_delta = [0f32; 2];
+            // Coarse levels only hand a start to the next one: epsilon in
+            // level-0 pixels (eps 2^level here); level 0 keeps the full epsilon.
+            let eps_level = if self.params.coarse_epsilon_scaling {
+                self.params.epsilon * (1u32 << level) as f32
+            } else {
+                self.params.epsilon
+            };
             status = LkStatus::NotConverged;
             for it in 0..self.params.max_iterations {
                 let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
@@ -478,7 +490,7 @@ impl Tracker {
                     newton_rhs(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, &self.tx, &self.ty, gain);
                 let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
                 q = [q[0] + d[0], q[1] + d[1]];
-                if d[0] * d[0] + d[1] * d[1] <= self.params.epsilon * self.params.epsilon {
+                if d[0] * d[0] + d[1] * d[1] <= eps_level * eps_level {
                     status = LkStatus::Tracked;
                     break;
                 }
