@@ -2,34 +2,13 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use common::*;
 use flowvel_core::rng::Rng;
 use flowvel_core::{solve_velocity, Geometry, Plane, RejectConfig, Rejector, SolveConfig};
 use nalgebra::Vector3;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: flowvel_testkit::Counting = flowvel_testkit::Counting;
 
 #[test]
 fn steady_state_allocates_nothing() {
@@ -52,14 +31,19 @@ fn steady_state_allocates_nothing() {
     let g = Geometry { plane, omega_cam: w, lever_cam: Vector3::new(0.0, 0.0, 0.2) };
     let mut rej = Rejector::new(200, RejectConfig::default());
     rej.solve_backward(&frames[0], &g).unwrap();
-    let before = ALLOCS.load(Ordering::SeqCst);
+    // The counter must see allocations at all, or the zero below proves nothing.
+    let probe = flowvel_testkit::allocations();
+    let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
+    assert!(flowvel_testkit::allocations() > probe, "the counting allocator is not installed");
+    drop(v);
+    let before = flowvel_testkit::allocations();
     let mut acc = 0.0;
     for f in &frames {
         acc += solve_velocity(f, &g, &SolveConfig::default()).unwrap().v_cam.x;
         acc += rej.solve_backward(f, &g).unwrap().0.v_cam.x;
         acc += rej.solve_forward(f, &g, &v).unwrap().0.v_cam.x;
     }
-    let after = ALLOCS.load(Ordering::SeqCst);
+    let after = flowvel_testkit::allocations();
     assert!(acc.is_finite());
     assert_eq!(after - before, 0, "allocations in the steady state");
 }

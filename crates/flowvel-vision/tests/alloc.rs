@@ -1,32 +1,11 @@
 //! The front end allocates nothing per frame once warmed up.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use flowvel_vision::features::{FeatureSet, FeatureSetParams};
 use flowvel_vision::{GrayImage, LkParams};
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: flowvel_testkit::Counting = flowvel_testkit::Counting;
 
 #[test]
 fn feature_set_steady_state_allocates_nothing() {
@@ -59,12 +38,17 @@ fn feature_set_steady_state_allocates_nothing() {
     for f in &frames[..3] {
         step(&mut fs, f);
     }
-    let before = ALLOCS.load(Ordering::SeqCst);
+    // The counter must see allocations at all, or the zero below proves nothing.
+    let probe = flowvel_testkit::allocations();
+    let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
+    assert!(flowvel_testkit::allocations() > probe, "the counting allocator is not installed");
+    drop(v);
+    let before = flowvel_testkit::allocations();
     let mut tracked = 0;
     for f in &frames[3..] {
         tracked += step(&mut fs, f);
     }
-    let after = ALLOCS.load(Ordering::SeqCst);
+    let after = flowvel_testkit::allocations();
     assert!(tracked > 100, "the test must track something: {tracked}");
     assert_eq!(after - before, 0, "allocations per frame in the steady state");
 }
