@@ -33,9 +33,9 @@ fn steady_state_allocates_nothing() {
     rej.solve_backward(&frames[0], &g).unwrap();
     // The counter must see allocations at all, or the zero below proves nothing.
     let probe = flowvel_testkit::allocations();
-    let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
+    let probe_vec: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
     assert!(flowvel_testkit::allocations() > probe, "the counting allocator is not installed");
-    drop(v);
+    drop(probe_vec);
     let before = flowvel_testkit::allocations();
     let mut acc = 0.0;
     for f in &frames {

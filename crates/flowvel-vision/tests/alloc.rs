@@ -40,9 +40,9 @@ fn feature_set_steady_state_allocates_nothing() {
     }
     // The counter must see allocations at all, or the zero below proves nothing.
     let probe = flowvel_testkit::allocations();
-    let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
+    let probe_vec: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
     assert!(flowvel_testkit::allocations() > probe, "the counting allocator is not installed");
-    drop(v);
+    drop(probe_vec);
     let before = flowvel_testkit::allocations();
     let mut tracked = 0;
     for f in &frames[3..] {
