@@ -100,6 +100,22 @@ pub struct OpticalVelocity {
     pub used: usize,
 }
 
+/// The three rows `(a, b)` of [3.16] for one point, `(n^T x) x^ v = d x^ (xdot - w^ x)`,
+/// in the source convention (`w_src = -omega_cam`).
+#[inline]
+fn point_rows(p: &FeatureMotion, n: &Vector3<f64>, d: f64, w_src: &Vector3<f64>) -> [([f64; 3], f64); 3] {
+    let (x, y) = (p.x.x, p.x.y);
+    let nx = n.x * x + n.y * y + n.z;
+    // c = xdot - w^ x, with xdot = (dx, dy, 0) and x = (x, y, 1).
+    let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&Vector3::new(x, y, 1.0));
+    // Rows of x^ = [[0,-1,y],[1,0,-x],[-y,x,0]]; b = d x^ c.
+    [
+        ([0.0, -nx, nx * y], d * (-c.y + y * c.z)),
+        ([nx, 0.0, -nx * x], d * (c.x - x * c.z)),
+        ([-nx * y, nx * x, 0.0], d * (-y * c.x + x * c.y)),
+    ]
+}
+
 /// Streaming least squares by Givens rotations: `R` upper triangular with
 /// `A = Q R`, `Q^T B` and the squared residual, updated one row at a time.
 #[derive(Debug, Clone, Copy)]
@@ -150,14 +166,9 @@ impl LsqAccumulator {
     /// Adds the three rows of [3.16] for one point (source convention inside).
     #[inline]
     pub fn add_point(&mut self, p: &FeatureMotion, n: &Vector3<f64>, d: f64, w_src: &Vector3<f64>) {
-        let (x, y) = (p.x.x, p.x.y);
-        let nx = n.x * x + n.y * y + n.z;
-        // c = xdot - w^ x, with xdot = (dx, dy, 0) and x = (x, y, 1).
-        let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&Vector3::new(x, y, 1.0));
-        // Rows of x^ = [[0,-1,y],[1,0,-x],[-y,x,0]]; b = d x^ c.
-        self.add_row([0.0, -nx, nx * y], d * (-c.y + y * c.z));
-        self.add_row([nx, 0.0, -nx * x], d * (c.x - x * c.z));
-        self.add_row([-nx * y, nx * x, 0.0], d * (-y * c.x + x * c.y));
+        for (a, b) in point_rows(p, n, d, w_src) {
+            self.add_row(a, b);
+        }
     }
 
     /// Folds another accumulator in: stacking the two triangles keeps the
@@ -240,12 +251,9 @@ impl BlockQr {
     /// Adds the three rows of [3.16] for one point (source convention inside).
     #[inline]
     pub fn add_point(&mut self, p: &FeatureMotion, n: &Vector3<f64>, d: f64, w_src: &Vector3<f64>) {
-        let (x, y) = (p.x.x, p.x.y);
-        let nx = n.x * x + n.y * y + n.z;
-        let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) - w_src.cross(&Vector3::new(x, y, 1.0));
-        self.push_row([0.0, -nx, nx * y], d * (-c.y + y * c.z));
-        self.push_row([nx, 0.0, -nx * x], d * (c.x - x * c.z));
-        self.push_row([-nx * y, nx * x, 0.0], d * (-y * c.x + x * c.y));
+        for (a, b) in point_rows(p, n, d, w_src) {
+            self.push_row(a, b);
+        }
         if self.rows == BLOCK_ROWS {
             self.flush();
         }

@@ -165,6 +165,13 @@ fn grad_at(p: &Plane<'_, i16>, x: isize, y: isize) -> f32 {
     }
 }
 
+/// Bilinear sample at the pixel grid point (x, y) with weights `w`, each
+/// tap read through `at` (mirrored image or zero gradient): the border path.
+#[inline]
+fn bilerp<T>(p: &Plane<'_, T>, x: isize, y: isize, w: [f32; 4], at: fn(&Plane<'_, T>, isize, isize) -> f32) -> f32 {
+    w[0] * at(p, x, y) + w[1] * at(p, x + 1, y) + w[2] * at(p, x, y + 1) + w[3] * at(p, x + 1, y + 1)
+}
+
 /// Samples the `win x win` window with top-left pixel (x0, y0) and bilinear
 /// weights `w` into `out` (rows `stride` apart, padding left zero), scaled.
 #[inline]
@@ -191,13 +198,8 @@ fn sample<T: Copy + Into<f32>>(
         }
     } else {
         for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            let (ya, yb) = (y0 + r as isize, y0 + r as isize + 1);
             for (j, v) in o.iter_mut().enumerate() {
-                let (xa, xb) = (x0 + j as isize, x0 + j as isize + 1);
-                *v = w[0] * border(p, xa, ya)
-                    + w[1] * border(p, xb, ya)
-                    + w[2] * border(p, xa, yb)
-                    + w[3] * border(p, xb, yb);
+                *v = bilerp(p, x0 + j as isize, y0 + r as isize, w, border);
             }
         }
     }
@@ -224,14 +226,9 @@ fn newton_rhs(
     let Some(base) = p.fast(x0, y0, stride + 1, win + 1).filter(|_| stride <= MAX_STRIDE) else {
         let (mut bx, mut by) = (0f32, 0f32);
         for r in 0..win {
-            let (ya, yb) = (y0 + r as isize, y0 + r as isize + 1);
             for j in 0..win {
-                let (xa, xb) = (x0 + j as isize, x0 + j as isize + 1);
                 let k = r * stride + j;
-                let jv = w[0] * img_at(p, xa, ya)
-                    + w[1] * img_at(p, xb, ya)
-                    + w[2] * img_at(p, xa, yb)
-                    + w[3] * img_at(p, xb, yb);
+                let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
                 let e = ti[k] - jv;
                 bx += e * tx[k];
                 by += e * ty[k];
@@ -291,23 +288,10 @@ fn window_stats(
         }
         return (sj / n, sa / n);
     }
+    // Near the border: the padding is the mirror img_at computes, so one path serves.
     for r in 0..win {
         for j in 0..win {
-            let (xa, ya) = (x0 + j as isize, y0 + r as isize);
-            let jv = match p.fast(xa, ya, 2, 2) {
-                Some(b) => {
-                    w[0] * f32::from(p.data[b])
-                        + w[1] * f32::from(p.data[b + 1])
-                        + w[2] * f32::from(p.data[b + p.pitch])
-                        + w[3] * f32::from(p.data[b + p.pitch + 1])
-                }
-                None => {
-                    w[0] * img_at(p, xa, ya)
-                        + w[1] * img_at(p, xa + 1, ya)
-                        + w[2] * img_at(p, xa, ya + 1)
-                        + w[3] * img_at(p, xa + 1, ya + 1)
-                }
-            };
+            let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
             sj += jv;
             sa += (ti[r * stride + j] - gain * jv).abs();
         }
