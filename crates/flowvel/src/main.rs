@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod cmd_hil;
 mod cmd_solve;
 mod cmd_track;
 mod csvin;
@@ -30,6 +31,10 @@ enum Command {
     Track(cmd_track::TrackArgs),
     /// Track through an image sequence as the loop does (CSV tracks on stdout, timing to --json).
     TrackSeq(cmd_track::TrackSeqArgs),
+    /// Fly a simulated scenario through the real loop (default: the thesis's square).
+    Hil(cmd_hil::HilArgs),
+    /// Measure the largest speed still measured within 10 % per height and camera mode.
+    Vmax(cmd_hil::VmaxArgs),
 }
 
 fn main() -> ExitCode {
@@ -39,6 +44,8 @@ fn main() -> ExitCode {
         Command::Study(a) => study::run(a),
         Command::Track(a) => cmd_track::track(a),
         Command::TrackSeq(a) => cmd_track::track_seq(a),
+        Command::Hil(a) => cmd_hil::run(a),
+        Command::Vmax(a) => cmd_hil::vmax(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

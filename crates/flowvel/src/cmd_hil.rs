@@ -1,0 +1,401 @@
+//! `flowvel hil` (a simulated flight through the real loop) and
+//! `flowvel vmax` (the largest measurable speed per height and camera mode).
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use flowvel_hil::scenario::CameraMode;
+use flowvel_hil::sim::{FlightLog, FlightSummary};
+use flowvel_hil::{Hil, HilOptions, Scenario};
+use flowvel_runtime::Stage;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::plot::{save_png, HistPanel, LinePanel, Panel, Series, COLORS};
+
+#[derive(Debug, Args)]
+pub struct HilArgs {
+    /// Built-in scenario (square, canyon, fast, hover-drift) or a TOML file.
+    #[arg(long, default_value = "square")]
+    pub scenario: String,
+    /// Write the JSON summary here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write plots (PNG) and a self-contained HTML page into this folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Timing-faithful: compute time times K advances the simulated clock
+    /// (1 = this machine; about 8-10 for a Pi 3B core). Without it, compute
+    /// takes no simulated time and the run is deterministic.
+    #[arg(long)]
+    pub cpu_scale: Option<f64>,
+    /// Turn moving-object and plane rejection off (or on) regardless of the scenario.
+    #[arg(long)]
+    pub reject: Option<bool>,
+    /// Fly only this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(1000);
+    if let Ok(style) = ProgressStyle::with_template("{prefix:>12} [{bar:40}] {percent:>3}% {elapsed_precise} eta {eta}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_prefix(label.to_string());
+    pb
+}
+
+/// Flies one scenario with a progress bar.
+pub fn fly(s: &Scenario, opts: &HilOptions, quiet: bool) -> Result<FlightLog> {
+    let hil = Hil::build(s, opts).with_context(|| format!("setting up scenario `{}`", s.name))?;
+    let pb = progress_bar(quiet, &s.name);
+    let log = hil.run(&mut |f| pb.set_position((f * 1000.0) as u64));
+    pb.finish_and_clear();
+    Ok(log)
+}
+
+fn print_summary(s: &FlightSummary) {
+    let p = |label: &str, e: &flowvel_hil::sim::AxisErrors| {
+        println!(
+            "  {label:<22} north {:.4}  east {:.4}  down {:.4}  horizontal {:.4}",
+            e.north, e.east, e.down, e.horizontal
+        );
+    };
+    println!(
+        "scenario {}: {:.1} s, {} frames exposed, {} processed, {} fixes ({:.1} %), {} dropped, {} overruns",
+        s.scenario,
+        s.duration_s,
+        s.exposed,
+        s.frames,
+        s.fixes,
+        100.0 * s.fix_rate,
+        s.dropped,
+        s.overruns
+    );
+    p("RMS error [m/s]", &s.rms_m_s);
+    p("max error [m/s]", &s.max_err_m_s);
+    p("IMU alone, RMS [m/s]", &s.imu_only_rms_m_s);
+    println!(
+        "  timing [ms] ({}):",
+        if s.timing_faithful { format!("timing-faithful, cpu-scale {}", s.cpu_scale) } else { "measured, deterministic clock".into() }
+    );
+    for st in Stage::ALL {
+        if let Some(t) = s.time_ms.get(st.name()) {
+            println!("    {:<8} median {:>7.3}  p90 {:>7.3}  p99 {:>7.3}  max {:>7.3}", st.name(), t.median, t.p90, t.p99, t.max);
+        }
+    }
+    println!(
+        "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times; link bad frames {}; sonar NACKs {}",
+        s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.link_bad_frames, s.sonar_nacks
+    );
+    let nf: Vec<String> = s.no_fix.iter().filter(|(_, v)| **v > 0).map(|(k, v)| format!("{k} {v}")).collect();
+    if !nf.is_empty() {
+        println!("  frames without a fix: {}", nf.join(", "));
+    }
+    for n in &s.notes {
+        println!("  note: {n}");
+    }
+}
+
+pub fn run(a: &HilArgs) -> Result<()> {
+    let s = Scenario::load(&a.scenario)?;
+    let opts = HilOptions { cpu_scale: a.cpu_scale, reject: a.reject, duration_s: a.duration };
+    if let Some(d) = a.duration {
+        anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
+    }
+    let log = fly(&s, &opts, a.quiet)?;
+    let summary = log.summary();
+    print_summary(&summary);
+    if let Some(p) = &a.json {
+        write_json(p, &summary)?;
+    }
+    if let Some(dir) = &a.report {
+        report(dir, &log, &summary)?;
+        println!("report: {}", dir.join("index.html").display());
+    }
+    Ok(())
+}
+
+fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
+    if let Some(d) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let text = serde_json::to_string_pretty(v)?;
+    std::fs::write(p, text + "\n").with_context(|| format!("writing {}", p.display()))
+}
+
+/// PNG plots and an HTML page with them embedded.
+fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let axes = ["north", "east", "down"];
+    let sm = &log.samples;
+    let mut panels = Vec::new();
+    for (k, ax) in axes.iter().enumerate() {
+        panels.push(Panel::Lines(LinePanel {
+            title: format!("v_{ax}: estimate vs truth"),
+            xlabel: "t [s]".into(),
+            ylabel: format!("v_{ax} [m/s]"),
+            logx: false,
+            series: vec![
+                Series::new("truth", COLORS[6], sm.iter().map(|x| (x.t_s, x.v_true[k], 0.0)).collect()),
+                Series::new("estimate", COLORS[k], sm.iter().map(|x| (x.t_s, x.v_est[k], 0.0)).collect()),
+                Series::new("IMU alone", COLORS[4], sm.iter().map(|x| (x.t_s, x.v_imu_only[k], 0.0)).collect()).dashed(),
+            ],
+        }));
+    }
+    save_png(&dir.join("velocity.png"), &format!("{}: published velocity vs truth", s.scenario), &panels, 1)?;
+    let err = Panel::Lines(LinePanel {
+        title: "error of the published estimate".into(),
+        xlabel: "t [s]".into(),
+        ylabel: "error [m/s]".into(),
+        logx: false,
+        series: axes
+            .iter()
+            .enumerate()
+            .map(|(k, ax)| Series::new(*ax, COLORS[k], sm.iter().map(|x| (x.t_s, x.v_est[k] - x.v_true[k], 0.0)).collect()))
+            .collect(),
+    });
+    save_png(&dir.join("error.png"), &format!("{}: error (RMS horizontal {:.3} m/s)", s.scenario, s.rms_m_s.horizontal), &[err], 1)?;
+    let fr = &log.frames;
+    let total: Vec<f64> = fr.iter().map(|f| f.stage_us[Stage::Total as usize] as f64 / 1000.0).collect();
+    let hi = total.iter().copied().fold(0.0f64, f64::max).max(0.1) * 1.05;
+    let stages = [Stage::Pyramid, Stage::Track, Stage::Detect, Stage::Solve];
+    let timing = vec![
+        Panel::Hist(HistPanel {
+            title: "time per frame (whole pipeline)".into(),
+            xlabel: "ms".into(),
+            range: (0.0, hi),
+            bins: 60,
+            groups: vec![("total".into(), COLORS[0], total.clone())],
+        }),
+        Panel::Lines(LinePanel {
+            title: "time per stage".into(),
+            xlabel: "t [s]".into(),
+            ylabel: "ms".into(),
+            logx: false,
+            series: stages
+                .iter()
+                .enumerate()
+                .map(|(k, st)| {
+                    Series::new(st.name(), COLORS[k], fr.iter().map(|f| (f.t_s, f.stage_us[*st as usize] as f64 / 1000.0, 0.0)).collect())
+                })
+                .collect(),
+        }),
+    ];
+    save_png(&dir.join("timing.png"), &format!("{}: timing", s.scenario), &timing, 1)?;
+    let feats = Panel::Lines(LinePanel {
+        title: "features per frame".into(),
+        xlabel: "t [s]".into(),
+        ylabel: "count".into(),
+        logx: false,
+        series: vec![
+            Series::new("tracked into the frame", COLORS[0], fr.iter().map(|f| (f.t_s, f.tracked as f64, 0.0)).collect()),
+            Series::new("after top-up", COLORS[1], fr.iter().map(|f| (f.t_s, f.features as f64, 0.0)).collect()),
+            Series::new("used in the fix", COLORS[2], sm.iter().map(|x| (x.t_s, x.used as f64, 0.0)).collect()),
+        ],
+    });
+    save_png(&dir.join("features.png"), &format!("{}: features", s.scenario), &[feats], 1)?;
+    write_json(&dir.join("summary.json"), s)?;
+
+    let mut html = String::new();
+    html.push_str("<!doctype html><html><head><meta charset=\"utf-8\"><title>flowvel HIL: ");
+    html.push_str(&escape(&s.scenario));
+    html.push_str("</title><style>body{font-family:sans-serif;max-width:1100px;margin:auto}td,th{padding:2px 10px;text-align:right}img{max-width:100%}</style></head><body>");
+    html.push_str(&format!("<h1>HIL flight: {}</h1><p>{}</p>", escape(&s.scenario), escape(&log.scenario.description)));
+    html.push_str(&format!(
+        "<p>{:.1} s, {} frames exposed, {} fixes ({:.1} %), {} dropped, {} overruns; {}.</p>",
+        s.duration_s,
+        s.exposed,
+        s.fixes,
+        100.0 * s.fix_rate,
+        s.dropped,
+        s.overruns,
+        if s.timing_faithful { format!("timing-faithful at cpu-scale {}", s.cpu_scale) } else { "deterministic clock".into() }
+    ));
+    html.push_str("<table><tr><th></th><th>north</th><th>east</th><th>down</th><th>horizontal</th></tr>");
+    for (label, e) in [("RMS error [m/s]", &s.rms_m_s), ("max error [m/s]", &s.max_err_m_s), ("IMU alone RMS [m/s]", &s.imu_only_rms_m_s)] {
+        html.push_str(&format!(
+            "<tr><th>{label}</th><td>{:.4}</td><td>{:.4}</td><td>{:.4}</td><td>{:.4}</td></tr>",
+            e.north, e.east, e.down, e.horizontal
+        ));
+    }
+    html.push_str("</table><h2>Timing [ms]</h2><table><tr><th>stage</th><th>median</th><th>p90</th><th>p99</th><th>max</th></tr>");
+    for st in Stage::ALL {
+        if let Some(t) = s.time_ms.get(st.name()) {
+            html.push_str(&format!(
+                "<tr><th>{}</th><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td></tr>",
+                st.name(),
+                t.median,
+                t.p90,
+                t.p99,
+                t.max
+            ));
+        }
+    }
+    html.push_str("</table>");
+    for f in ["velocity.png", "error.png", "timing.png", "features.png"] {
+        let bytes = std::fs::read(dir.join(f)).with_context(|| format!("reading back {f}"))?;
+        html.push_str(&format!("<h2>{f}</h2><img alt=\"{f}\" src=\"data:image/png;base64,{}\">", base64(&bytes)));
+    }
+    html.push_str("</body></html>\n");
+    std::fs::write(dir.join("index.html"), html).with_context(|| format!("writing {}", dir.join("index.html").display()))
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// Standard base64 (RFC 4648) for embedding the PNGs in the page.
+fn base64(data: &[u8]) -> String {
+    const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(data.len().div_ceil(3) * 4);
+    for c in data.chunks(3) {
+        let b = [c[0], *c.get(1).unwrap_or(&0), *c.get(2).unwrap_or(&0)];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= c.len() {
+                out.push(T[((n >> (18 - 6 * k)) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+#[derive(Debug, Args)]
+pub struct VmaxArgs {
+    /// Heights to test, m.
+    #[arg(long, num_args = 1.., default_values_t = vec![1.0, 2.0, 4.0])]
+    pub height: Vec<f64>,
+    /// Timing-faithful factor (1 = this machine, the default; 8-10 for a Pi 3B core).
+    #[arg(long, default_value_t = 1.0)]
+    pub cpu_scale: f64,
+    /// Write the JSON result here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Camera modes to test (binned, cropped); default both.
+    #[arg(long, num_args = 1..)]
+    pub mode: Vec<String>,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct VmaxPoint {
+    height_m: f64,
+    v_max_m_s: f64,
+    v_max_over_d: f64,
+    camera_mode: String,
+    fps: f64,
+    focal_px: f64,
+    /// The image-crossing bound [4.10]: fps x image width at distance d.
+    crossing_bound_m_s: f64,
+    ramp_top_m_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct VmaxReport {
+    points: Vec<VmaxPoint>,
+    thesis_over_d: f64,
+    px4flow_over_d: f64,
+    cpu_scale: f64,
+}
+
+/// A straight speed ramp at height `h` in mode `mode`.
+pub fn ramp_scenario(h: f64, mode: CameraMode, top: f64) -> Result<Scenario> {
+    let mut s = Scenario::load("fast")?;
+    s.name = format!("vmax-{}-{h}m", mode.name());
+    s.camera.mode = mode;
+    s.camera.fps = match mode {
+        CameraMode::Binned => 41.0,
+        CameraMode::Cropped => 200.0,
+    };
+    s.trajectory.start = [0.0, 0.0, h];
+    s.trajectory.accel = 2.0;
+    s.trajectory.initial_hold_s = 1.0;
+    s.trajectory.final_hold_s = 0.2;
+    let ramp = top * std::f64::consts::PI / (2.0 * 2.0);
+    let dist = top * ramp / 2.0 * 1.02;
+    s.trajectory.legs = vec![flowvel_hil::scenario::LegSection { to: [dist * 2.0, 0.0, h], speed: top, yaw_deg: None, hold_s: 0.0 }];
+    // Stop the flight at the top of the ramp.
+    s.duration_s = 1.0 + ramp;
+    s.validate()?;
+    Ok(s)
+}
+
+pub fn vmax(a: &VmaxArgs) -> Result<()> {
+    anyhow::ensure!(a.cpu_scale.is_finite() && a.cpu_scale > 0.0, "--cpu-scale must be positive, got {}", a.cpu_scale);
+    let modes: Vec<CameraMode> = if a.mode.is_empty() {
+        vec![CameraMode::Binned, CameraMode::Cropped]
+    } else {
+        a.mode
+            .iter()
+            .map(|m| match m.as_str() {
+                "binned" => Ok(CameraMode::Binned),
+                "cropped" => Ok(CameraMode::Cropped),
+                other => Err(anyhow::anyhow!("--mode {other}: expected binned or cropped")),
+            })
+            .collect::<Result<_>>()?
+    };
+    let mut points = Vec::new();
+    for &h in &a.height {
+        anyhow::ensure!(h.is_finite() && (0.3..=7.0).contains(&h), "--height {h}: the sonar measures 0.3 to 7 m");
+        for &mode in &modes {
+            let s0 = ramp_scenario(h, mode, 1.0)?;
+            let f = mode.focal_px(s0.camera.width);
+            let bound = s0.camera.fps * f64::from(s0.camera.width) / f * h;
+            // Ramp to 1.3x the image-crossing bound: failure comes before.
+            let top = (1.3 * bound).min(40.0);
+            let s = ramp_scenario(h, mode, top)?;
+            let log = fly(&s, &HilOptions { cpu_scale: Some(a.cpu_scale), ..HilOptions::default() }, a.quiet)?;
+            let sum = log.summary();
+            let v = sum.v_max_m_s;
+            println!(
+                "height {h:.1} m, {:<7} {:>5.0} fps (f {:.0} px): v_max {:.2} m/s = {:.1} d   (image-crossing bound {:.1} m/s)",
+                mode.name(),
+                s.camera.fps,
+                f,
+                v,
+                v / h,
+                bound
+            );
+            points.push(VmaxPoint {
+                height_m: h,
+                v_max_m_s: v,
+                v_max_over_d: v / h,
+                camera_mode: mode.name().into(),
+                fps: s.camera.fps,
+                focal_px: f,
+                crossing_bound_m_s: bound,
+                ramp_top_m_s: top,
+            });
+        }
+    }
+    println!("reference: thesis 2.9 d (Pi 3B, Python/OpenCV); PX4FLOW 2.4 d (4 px x 400 Hz / 667 px)");
+    if let Some(p) = &a.json {
+        write_json(p, &VmaxReport { points, thesis_over_d: 2.9, px4flow_over_d: 4.0 * 400.0 / 667.0, cpu_scale: a.cpu_scale })?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_matches_rfc4648_vectors() {
+        for (i, o) in [("", ""), ("f", "Zg=="), ("fo", "Zm8="), ("foo", "Zm9v"), ("foobar", "Zm9vYmFy")] {
+            assert_eq!(base64(i.as_bytes()), o);
+        }
+    }
+}

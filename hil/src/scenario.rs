@@ -1,0 +1,405 @@
+//! Scenario files (TOML): camera mode, texture, planes and movers,
+//! trajectory, noise, pipeline settings, seed, duration. Every field has a
+//! default, so a scenario states only what it changes. The built-in ones
+//! live in `scenarios/` at the workspace root and are embedded in the binary.
+
+use serde::Deserialize;
+
+use crate::trajectory::{Leg, Plan};
+
+/// Built-in scenarios: (name, TOML text).
+pub const BUILTIN: [(&str, &str); 4] = [
+    ("square", include_str!("../../scenarios/square.toml")),
+    ("canyon", include_str!("../../scenarios/canyon.toml")),
+    ("fast", include_str!("../../scenarios/fast.toml")),
+    ("hover-drift", include_str!("../../scenarios/hover-drift.toml")),
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("scenario `{0}` is neither built in (square, canyon, fast, hover-drift) nor a readable file: {1}")]
+    NotFound(String, String),
+    #[error("scenario `{name}`: {msg}")]
+    Parse { name: String, msg: String },
+    #[error("scenario `{name}`: {field} {msg}")]
+    Invalid { name: String, field: &'static str, msg: String },
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub seed: u64,
+    /// Seconds; 0 flies the whole plan.
+    pub duration_s: f64,
+    pub camera: CameraSection,
+    pub texture: TextureSection,
+    pub slabs: Vec<SlabSection>,
+    pub trajectory: TrajectorySection,
+    pub noise: NoiseSection,
+    pub pipeline: PipelineSection,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Self {
+            name: "unnamed".into(),
+            description: String::new(),
+            seed: 1,
+            duration_s: 0.0,
+            camera: CameraSection::default(),
+            texture: TextureSection::default(),
+            slabs: Vec::new(),
+            trajectory: TrajectorySection::default(),
+            noise: NoiseSection::default(),
+            pipeline: PipelineSection::default(),
+        }
+    }
+}
+
+/// Pi Camera v2 (IMX219) modes, SPEC section 12.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraMode {
+    /// 1640x1232 2x2-binned, full 62.2 x 48.8 deg field, up to 41 fps, scaled to the stream size.
+    Binned,
+    /// 1280x960 centre crop binned to 640x480: 26.5 x 20.1 deg, up to 206 fps.
+    Cropped,
+}
+
+impl CameraMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Binned => "binned",
+            Self::Cropped => "cropped",
+        }
+    }
+    /// Highest frame rate of the sensor mode.
+    pub fn max_fps(self) -> f64 {
+        match self {
+            Self::Binned => 41.0,
+            Self::Cropped => 206.0,
+        }
+    }
+    /// Focal length in pixels of a stream `width` wide.
+    pub fn focal_px(self, width: u32) -> f64 {
+        // Full sensor: f = 3.04 mm / 1.12 um = 2714 px over 3280 px.
+        match self {
+            Self::Binned => 2714.0 * f64::from(width) / 3280.0,
+            Self::Cropped => 2714.0 / 2.0 * f64::from(width) / 640.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSection {
+    pub mode: CameraMode,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    /// Exposure start to buffer in the loop, ms.
+    pub latency_ms: f64,
+    /// Rolling-shutter readout, first to last row, ms (0 = global shutter).
+    pub readout_ms: f64,
+    /// Exposure for motion blur, ms (0 = none).
+    pub exposure_ms: f64,
+    /// Pixel noise, grey levels (std).
+    pub noise: f64,
+    /// Brightness wobble amplitude (0.1 = +-10 %) and its period, s.
+    pub gain_wobble: f64,
+    pub gain_period_s: f64,
+}
+
+impl Default for CameraSection {
+    fn default() -> Self {
+        Self {
+            mode: CameraMode::Binned,
+            width: 640,
+            height: 480,
+            fps: 30.0,
+            latency_ms: 25.0,
+            readout_ms: 0.0,
+            exposure_ms: 0.0,
+            noise: 1.0,
+            gain_wobble: 0.0,
+            gain_period_s: 5.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TextureSection {
+    /// Image file for the ground, or "default" (the CC0 nadir photo in
+    /// `../shared/data/aerial/`, procedural texture if absent), or "procedural".
+    pub file: String,
+    /// Metres per texture pixel.
+    pub metres_per_pixel: f64,
+}
+
+impl Default for TextureSection {
+    fn default() -> Self {
+        Self { file: "default".into(), metres_per_pixel: 0.004 }
+    }
+}
+
+/// A horizontal plane above the ground (static) or a mover (velocity set).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlabSection {
+    /// Height above the ground, m.
+    pub height: f64,
+    /// [north_min, east_min, north_max, east_max] at t = 0, m.
+    pub rect: [f64; 4],
+    /// [north, east] m/s.
+    pub velocity: [f64; 2],
+    /// Brightness gain of its texture.
+    pub gain: f64,
+    /// Texture offset so it does not continue the ground's pattern, m.
+    pub texture_offset: [f64; 2],
+}
+
+impl Default for SlabSection {
+    fn default() -> Self {
+        Self { height: 0.0, rect: [0.0; 4], velocity: [0.0; 2], gain: 1.15, texture_offset: [37.0, 23.0] }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LegSection {
+    /// [north, east, height above ground], m.
+    pub to: [f64; 3],
+    pub speed: f64,
+    /// Yaw to turn to in the hover before the leg, degrees.
+    pub yaw_deg: Option<f64>,
+    pub hold_s: f64,
+}
+
+impl Default for LegSection {
+    fn default() -> Self {
+        Self { to: [0.0, 0.0, 1.0], speed: 1.0, yaw_deg: None, hold_s: 0.5 }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrajectorySection {
+    /// [north, east, height above ground], m.
+    pub start: [f64; 3],
+    pub start_yaw_deg: f64,
+    /// Peak acceleration of speed ramps, m/s².
+    pub accel: f64,
+    /// Peak yaw rate, deg/s.
+    pub yaw_rate_deg: f64,
+    pub initial_hold_s: f64,
+    pub final_hold_s: f64,
+    /// [amplitude m, period s] of a gentle wander (hover realism); [0, 0] = none.
+    pub wander: [f64; 2],
+    pub legs: Vec<LegSection>,
+}
+
+impl Default for TrajectorySection {
+    fn default() -> Self {
+        Self {
+            start: [0.0, 0.0, 1.0],
+            start_yaw_deg: 0.0,
+            accel: 1.5,
+            yaw_rate_deg: 60.0,
+            initial_hold_s: 1.0,
+            final_hold_s: 1.0,
+            wander: [0.0, 0.0],
+            legs: Vec::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseSection {
+    /// Accelerometer white noise, m/s² per sample.
+    pub accel_sigma: f64,
+    /// Gyro white noise, rad/s per sample (SPEC 6: 0.00071).
+    pub gyro_sigma: f64,
+    pub accel_bias: [f64; 3],
+    pub gyro_bias: [f64; 3],
+    /// Bias random walks per sqrt(s).
+    pub accel_walk: f64,
+    pub gyro_walk: f64,
+    /// Attitude error per axis, rad (SPEC 6: normal error 0.00065).
+    pub attitude_sigma: f64,
+    /// Sonar noise, cm, on top of 1 cm quantisation.
+    pub sonar_cm: f64,
+    /// Probability of a spurious sonar NACK per transaction.
+    pub sonar_nack: f64,
+    /// Garbage burst every N autopilot messages (0 = clean link).
+    pub garbage_every: u32,
+}
+
+impl Default for NoiseSection {
+    fn default() -> Self {
+        let d = crate::devices::ImuNoise::default();
+        Self {
+            accel_sigma: d.accel_sigma,
+            gyro_sigma: d.gyro_sigma,
+            accel_bias: d.accel_bias,
+            gyro_bias: d.gyro_bias,
+            accel_walk: d.accel_walk,
+            gyro_walk: d.gyro_walk,
+            attitude_sigma: d.attitude_sigma,
+            sonar_cm: 0.5,
+            sonar_nack: 0.01,
+            garbage_every: 50,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineSection {
+    /// Reject moving points and other planes (SPEC 7).
+    pub reject: bool,
+    pub max_features: usize,
+    /// Predict feature positions from the IMU before tracking.
+    pub predict: bool,
+    /// "vision-speed", "odometry" or "optical-flow".
+    pub output: String,
+    /// Camera relative to the IMU, body FRD, m (T1).
+    pub lever_arm: [f64; 3],
+    /// Sonar relative to the camera, camera axes, m (T2).
+    pub sonar_offset: [f64; 3],
+    /// Half opening of the sonar beam, deg.
+    pub sonar_cone_deg: f64,
+    /// LK window, px, and pyramid levels above the base.
+    pub window: usize,
+    pub levels: usize,
+}
+
+impl Default for PipelineSection {
+    fn default() -> Self {
+        Self {
+            reject: true,
+            max_features: 100,
+            predict: true,
+            output: "vision-speed".into(),
+            lever_arm: [0.05, 0.0, 0.03],
+            sonar_offset: [0.03, 0.0, 0.0],
+            sonar_cone_deg: 10.0,
+            window: 21,
+            levels: 3,
+        }
+    }
+}
+
+impl Scenario {
+    /// A built-in name or a file path.
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+            return Self::parse(name_or_path, text);
+        }
+        let text = std::fs::read_to_string(name_or_path)
+            .map_err(|e| ScenarioError::NotFound(name_or_path.to_string(), e.to_string()))?;
+        Self::parse(name_or_path, &text)
+    }
+
+    pub fn parse(name: &str, text: &str) -> Result<Self, ScenarioError> {
+        let s: Scenario =
+            toml::from_str(text).map_err(|e| ScenarioError::Parse { name: name.to_string(), msg: e.to_string() })?;
+        s.validate()?;
+        Ok(s)
+    }
+
+    fn bad(&self, field: &'static str, msg: impl Into<String>) -> ScenarioError {
+        ScenarioError::Invalid { name: self.name.clone(), field, msg: msg.into() }
+    }
+
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        let c = &self.camera;
+        if !(c.fps > 0.0 && c.fps <= c.mode.max_fps()) {
+            return Err(self.bad("camera.fps", format!("{} outside (0, {}] for mode {}", c.fps, c.mode.max_fps(), c.mode.name())));
+        }
+        if c.width < 64 || c.height < 48 || c.width > 1640 || c.height > 1232 {
+            return Err(self.bad("camera.width/height", "must be within 64x48 .. 1640x1232"));
+        }
+        for (v, f) in [(c.latency_ms, "camera.latency_ms"), (c.readout_ms, "camera.readout_ms"), (c.exposure_ms, "camera.exposure_ms"), (c.noise, "camera.noise")] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(self.bad(f, "must be finite and >= 0"));
+            }
+        }
+        if !(self.texture.metres_per_pixel.is_finite() && self.texture.metres_per_pixel > 0.0) {
+            return Err(self.bad("texture.metres_per_pixel", "must be > 0"));
+        }
+        if self.trajectory.start[2] <= 0.2 {
+            return Err(self.bad("trajectory.start", "height must be above the sonar's 0.2 m minimum"));
+        }
+        for l in &self.trajectory.legs {
+            if !(l.speed.is_finite() && l.speed > 0.0) || l.to[2] <= 0.2 || !(l.hold_s >= 0.0) {
+                return Err(self.bad("trajectory.legs", "speed > 0, height > 0.2 m and hold_s >= 0 required"));
+            }
+        }
+        if !(self.trajectory.accel > 0.0) {
+            return Err(self.bad("trajectory.accel", "must be > 0"));
+        }
+        for s in &self.slabs {
+            if !(s.rect[2] > s.rect[0] && s.rect[3] > s.rect[1]) || s.height < 0.0 {
+                return Err(self.bad("slabs", "rect needs north_min < north_max, east_min < east_max, height >= 0"));
+            }
+        }
+        if flowvel_mavlink::OutputMode::parse(&self.pipeline.output).is_none() {
+            return Err(self.bad("pipeline.output", "must be vision-speed, odometry or optical-flow"));
+        }
+        if self.pipeline.max_features < 8 || self.pipeline.max_features > 1000 {
+            return Err(self.bad("pipeline.max_features", "must be within 8..1000"));
+        }
+        if self.pipeline.window < 5 || self.pipeline.window % 2 == 0 || self.pipeline.levels > 5 {
+            return Err(self.bad("pipeline.window/levels", "window odd >= 5, levels <= 5"));
+        }
+        Ok(())
+    }
+
+    /// The flight plan in SI units.
+    pub fn plan(&self) -> Plan {
+        let t = &self.trajectory;
+        Plan {
+            start: t.start,
+            start_yaw: t.start_yaw_deg.to_radians(),
+            legs: t
+                .legs
+                .iter()
+                .map(|l| Leg { to: l.to, speed: l.speed, yaw: l.yaw_deg.map(f64::to_radians), hold_s: l.hold_s })
+                .collect(),
+            accel: t.accel,
+            yaw_rate: t.yaw_rate_deg.to_radians(),
+            initial_hold_s: t.initial_hold_s,
+            final_hold_s: t.final_hold_s,
+            wander: (t.wander[0] > 0.0 && t.wander[1] > 0.0).then_some((t.wander[0], t.wander[1])),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtins_parse_and_validate() {
+        for (name, _) in BUILTIN {
+            let s = Scenario::load(name).unwrap();
+            assert_eq!(s.name, name);
+            assert!(!s.description.is_empty(), "{name} needs a description");
+        }
+    }
+
+    #[test]
+    fn bad_values_give_clear_errors() {
+        let e = Scenario::parse("x", "name = \"x\"\n[camera]\nfps = 500\n").unwrap_err().to_string();
+        assert!(e.contains("camera.fps"), "{e}");
+        let e = Scenario::parse("x", "[camera]\nfsp = 30\n").unwrap_err().to_string();
+        assert!(e.contains("fsp"), "{e}");
+        let e = Scenario::parse("x", "[pipeline]\noutput = \"gps\"\n").unwrap_err().to_string();
+        assert!(e.contains("pipeline.output"), "{e}");
+        assert!(matches!(Scenario::load("no-such-scenario"), Err(ScenarioError::NotFound(..))));
+    }
+}
