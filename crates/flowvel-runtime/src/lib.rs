@@ -76,6 +76,8 @@ pub struct RuntimeConfig {
     pub exposure_offset_us: u64,
     /// Predict each feature's position from the IMU before tracking.
     pub predict: bool,
+    /// Forward rejection from the IMU-predicted velocity (else backward, robust).
+    pub forward_reject: bool,
     pub imu_stale_us: u64,
     pub sonar_stale_us: u64,
     /// More than this many frame intervals between two frames: start over.
@@ -208,8 +210,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         }
         let (w, h) = (cfg.intrinsics.width as usize, cfg.intrinsics.height as usize);
         let fs = FeatureSet::new(w, h, cfg.features.clone())?;
-        let solver =
+        let mut solver =
             FixSolver::new(cfg.intrinsics.clone(), cfg.mount, cfg.solve, cfg.reject, cfg.features.max_features * 2);
+        solver.forward = cfg.forward_reject;
         let link = AutopilotLink::new(transport, cfg.link.clone());
         Ok(Self {
             cfg,
@@ -246,6 +249,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     }
     pub fn features(&self) -> &FeatureSet {
         &self.fs
+    }
+    pub fn solver(&self) -> &FixSolver {
+        &self.solver
     }
     pub fn last_estimate(&self) -> Option<&Estimate> {
         self.last_estimate.as_ref()

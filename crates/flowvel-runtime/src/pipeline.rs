@@ -3,7 +3,7 @@
 
 use flowvel_core::frames::{ground_normal_cam, imu_velocity};
 use flowvel_core::{
-    solve_velocity, CameraMount, CoreError, FeatureMotion, Geometry, Intrinsics, Plane, RejectConfig, Rejector,
+    solve_velocity, CameraMount, CoreError, FeatureMotion, Geometry, Intrinsics, Plane, RejectConfig, RejectStats, Rejector,
     SolveConfig,
 };
 use flowvel_vision::features::Track;
@@ -62,6 +62,12 @@ pub struct FixSolver {
     /// Floor of the velocity standard deviation per axis (m/s): the
     /// residual-based covariance knows nothing of height or gyro errors.
     pub sigma_floor: f64,
+    /// Forward rejection (reference = the IMU-predicted velocity) instead of
+    /// the backward robust start. Backward is the default: a biased
+    /// prediction cannot lock itself in.
+    pub forward: bool,
+    /// What the rejector decided on the last fix (`None` without rejection).
+    pub last_reject: Option<RejectStats>,
 }
 
 impl FixSolver {
@@ -79,6 +85,8 @@ impl FixSolver {
             rejector: reject.map(|c| Rejector::new(capacity, c)),
             motions: Vec::with_capacity(capacity),
             sigma_floor: 0.02,
+            forward: false,
+            last_reject: None,
         }
     }
 
@@ -122,8 +130,16 @@ impl FixSolver {
         }
         let g = self.geometry(l)?;
         let sol = match (&mut self.rejector, l.v_cam_pred) {
-            (Some(r), Some(pred)) => r.solve_forward(&self.motions, &g, &pred)?.0,
-            (Some(r), None) => r.solve_backward(&self.motions, &g)?.0,
+            (Some(r), Some(pred)) if self.forward => {
+                let (v, st) = r.solve_forward(&self.motions, &g, &pred)?;
+                self.last_reject = Some(st);
+                v
+            }
+            (Some(r), _) => {
+                let (v, st) = r.solve_backward(&self.motions, &g)?;
+                self.last_reject = Some(st);
+                v
+            }
             (None, _) => solve_velocity(&self.motions, &g, &self.solve)?,
         };
         // C -> body -> NED for the IMU velocity.
