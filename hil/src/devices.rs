@@ -146,7 +146,13 @@ impl SimAutopilot {
             parser: Parser::new(),
             rng: Rng::stream(seed, 0xA0),
             boot_offset_us: 12_345_678,
-            streams: [s(RAW_IMU, 10.0), s(ATTITUDE_QUATERNION, 10.0), s(ATTITUDE, 10.0), s(HEARTBEAT, 1.0), s(SYSTEM_TIME, 1.0)],
+            streams: [
+                s(RAW_IMU, 10.0),
+                s(ATTITUDE_QUATERNION, 10.0),
+                s(ATTITUDE, 10.0),
+                s(HEARTBEAT, 1.0),
+                s(SYSTEM_TIME, 1.0),
+            ],
             noise,
             accel_bias: noise.accel_bias.into(),
             gyro_bias: noise.gyro_bias.into(),
@@ -259,11 +265,9 @@ impl SimAutopilot {
 
     /// Emits every message due up to `now`, in time order.
     pub fn run_until(&mut self, now: Micros) {
-        loop {
-            let Some(k) = (0..self.streams.len()).filter(|&k| self.streams[k].next_us <= now).min_by_key(|&k| self.streams[k].next_us)
-            else {
-                break;
-            };
+        while let Some(k) =
+            (0..self.streams.len()).filter(|&k| self.streams[k].next_us <= now).min_by_key(|&k| self.streams[k].next_us)
+        {
             let (id, t) = (self.streams[k].id, self.streams[k].next_us);
             self.streams[k].next_us += self.streams[k].period_us.max(1);
             let m = self.message(id, t);
@@ -313,7 +317,8 @@ impl SimAutopilot {
                         result = MavResult::MAV_RESULT_ACCEPTED;
                     }
                 }
-                let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result, ..Default::default() });
+                let ack =
+                    MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result, ..Default::default() });
                 self.send(&ack);
             }
             MavMessage::VISION_SPEED_ESTIMATE(_) => {
@@ -506,7 +511,9 @@ impl SimCamera {
     pub fn render(&mut self, t: Micros) {
         let (w, h) = (self.img.width, self.img.height);
         let subs: u64 = if self.model.exposure_us > 0 { 3 } else { 1 };
-        let gain = 1.0 + self.model.gain_wobble.0 * (2.0 * std::f64::consts::PI * secs(t) / self.model.gain_wobble.1.max(0.1)).sin();
+        let gain = 1.0
+            + self.model.gain_wobble.0
+                * (2.0 * std::f64::consts::PI * secs(t) / self.model.gain_wobble.1.max(0.1)).sin();
         let mut acc = vec![0f32; if subs > 1 { w * h } else { 0 }];
         for s in 0..subs {
             let ts = t + if subs > 1 { self.model.exposure_us * s / (subs - 1) } else { 0 };

@@ -318,12 +318,18 @@ impl Scenario {
     pub fn validate(&self) -> Result<(), ScenarioError> {
         let c = &self.camera;
         if !(c.fps > 0.0 && c.fps <= c.mode.max_fps()) {
-            return Err(self.bad("camera.fps", format!("{} outside (0, {}] for mode {}", c.fps, c.mode.max_fps(), c.mode.name())));
+            return Err(self
+                .bad("camera.fps", format!("{} outside (0, {}] for mode {}", c.fps, c.mode.max_fps(), c.mode.name())));
         }
         if c.width < 64 || c.height < 48 || c.width > 1640 || c.height > 1232 {
             return Err(self.bad("camera.width/height", "must be within 64x48 .. 1640x1232"));
         }
-        for (v, f) in [(c.latency_ms, "camera.latency_ms"), (c.readout_ms, "camera.readout_ms"), (c.exposure_ms, "camera.exposure_ms"), (c.noise, "camera.noise")] {
+        for (v, f) in [
+            (c.latency_ms, "camera.latency_ms"),
+            (c.readout_ms, "camera.readout_ms"),
+            (c.exposure_ms, "camera.exposure_ms"),
+            (c.noise, "camera.noise"),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(self.bad(f, "must be finite and >= 0"));
             }
@@ -335,11 +341,11 @@ impl Scenario {
             return Err(self.bad("trajectory.start", "height must be above the sonar's 0.2 m minimum"));
         }
         for l in &self.trajectory.legs {
-            if !(l.speed.is_finite() && l.speed > 0.0) || l.to[2] <= 0.2 || !(l.hold_s >= 0.0) {
+            if !(l.speed.is_finite() && l.speed > 0.0) || l.to[2] <= 0.2 || l.hold_s.is_nan() || l.hold_s < 0.0 {
                 return Err(self.bad("trajectory.legs", "speed > 0, height > 0.2 m and hold_s >= 0 required"));
             }
         }
-        if !(self.trajectory.accel > 0.0) {
+        if self.trajectory.accel.is_nan() || self.trajectory.accel <= 0.0 {
             return Err(self.bad("trajectory.accel", "must be > 0"));
         }
         for s in &self.slabs {

@@ -191,7 +191,13 @@ mod tests {
     fn slabs_occlude_the_ground_and_move() {
         let scene = Scene {
             ground: Texture::procedural(64, 0.01, 1),
-            slabs: vec![Slab { height: 1.0, rect: [0.0, 0.0, 1.0, 1.0], velocity: [1.0, 0.0], tex_offset: [0.0; 2], gain: 1.0 }],
+            slabs: vec![Slab {
+                height: 1.0,
+                rect: [0.0, 0.0, 1.0, 1.0],
+                velocity: [1.0, 0.0],
+                tex_offset: [0.0; 2],
+                gain: 1.0,
+            }],
         };
         let o = Vector3::new(0.5, 0.5, -3.0);
         let down = Vector3::z();
@@ -208,7 +214,13 @@ mod tests {
     fn cone_finds_the_nearest_echo() {
         let scene = Scene {
             ground: Texture::procedural(64, 0.01, 1),
-            slabs: vec![Slab { height: 1.0, rect: [0.3, -1.0, 1.0, 1.0], velocity: [0.0; 2], tex_offset: [0.0; 2], gain: 1.0 }],
+            slabs: vec![Slab {
+                height: 1.0,
+                rect: [0.3, -1.0, 1.0, 1.0],
+                velocity: [0.0; 2],
+                tex_offset: [0.0; 2],
+                gain: 1.0,
+            }],
         };
         let o = Vector3::new(0.0, 0.0, -2.0);
         // Axis misses the slab (at north 0), a 15-degree cone reaches it (tan 15 * 1 m = 0.27 m < 0.3: no).

@@ -222,7 +222,7 @@ impl Hil {
             noise: c.noise,
             gain_wobble: (c.gain_wobble, c.gain_period_s),
         };
-        let camera = SimCamera::new(world.clone(), cfg.intrinsics.clone(), model, s.seed);
+        let camera = SimCamera::new(world.clone(), cfg.intrinsics, model, s.seed);
         let runtime = Runtime::new(cfg, clock.clone(), our_end, Some(sonar))?;
         Ok(Self {
             clock,

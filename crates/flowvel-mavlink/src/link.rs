@@ -325,7 +325,7 @@ impl<T: Transport> AutopilotLink<T> {
     /// Sends the estimate in the configured form. In optical-flow mode the
     /// caller sends DISTANCE_SENSOR with [`AutopilotLink::send_range`].
     pub fn send_estimate(&mut self, e: &Estimate, mode: OutputMode, f_px: f64, dt_s: f64) -> Result<(), OutputError> {
-        let t = self.ts.to_autopilot(e.t_exposure_us);
+        let t = self.ts.to_autopilot(e.t_us);
         let msg = match mode {
             OutputMode::VisionSpeed => outputs::vision_speed(e, t),
             OutputMode::Odometry => outputs::odometry(e, t),

@@ -18,7 +18,10 @@ pub enum Telemetry {
         armed: bool,
         mav_type: u32,
     },
+    /// From ATTITUDE (Euler angles, converted).
     Attitude(AttitudeSample),
+    /// From ATTITUDE_QUATERNION (normalised).
+    AttitudeQuaternion(AttitudeSample),
     Imu(ImuSample),
     SystemTime {
         unix_us: u64,
@@ -91,7 +94,7 @@ pub fn convert(msg: &MavMessage, system_id: u8, component_id: u8, now_us: u64, t
             let rates = [a.rollspeed, a.pitchspeed, a.yawspeed].map(f64::from);
             let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
             (finite(&q) && finite(&rates) && norm > 1e-6).then(|| {
-                Telemetry::Attitude(AttitudeSample {
+                Telemetry::AttitudeQuaternion(AttitudeSample {
                     t_us: ts.to_local(t, now_us),
                     q_wxyz: q.map(|c| c / norm),
                     rates_body: rates,

@@ -57,7 +57,7 @@ fn telemetry_in_and_heartbeat_out_over_a_pty() {
         std::thread::sleep(Duration::from_millis(2));
     }
     assert!(matches!(got[0], Telemetry::Heartbeat { system_id: 1, armed: true, .. }), "{got:?}");
-    let Telemetry::Attitude(a) = got[1] else { panic!("{got:?}") };
+    let Telemetry::AttitudeQuaternion(a) = got[1] else { panic!("{got:?}") };
     assert_eq!(a.q_wxyz, [1.0, 0.0, 0.0, 0.0]);
     assert!((a.rates_body[2] - 0.5).abs() < 1e-7);
     let Telemetry::Imu(i) = got[2] else { panic!("{got:?}") };

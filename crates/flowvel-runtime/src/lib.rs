@@ -140,7 +140,9 @@ pub struct Counters {
     pub resets: u64,
 }
 
-/// The outcome of one processed frame.
+/// The outcome of one processed frame (large but `Copy`, returned by value
+/// once per frame; boxing would allocate per frame).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum FrameOutcome {
     Fix { fix: OpticalFix, estimate: Estimate },
@@ -166,6 +168,7 @@ pub struct Runtime<C: Clock, T: Transport, I: I2c> {
     solver: FixSolver,
     last_range: Option<RangeSample>,
     new_range: bool,
+    last_quaternion_us: Option<Micros>,
     prev_exposure: Option<Micros>,
     fused: Option<Fused>,
     p_ned: Vector3<f64>,
@@ -209,9 +212,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             return Err(StartError::Config("detect_fraction must be within 0..1"));
         }
         let (w, h) = (cfg.intrinsics.width as usize, cfg.intrinsics.height as usize);
-        let fs = FeatureSet::new(w, h, cfg.features.clone())?;
+        let fs = FeatureSet::new(w, h, cfg.features)?;
         let mut solver =
-            FixSolver::new(cfg.intrinsics.clone(), cfg.mount, cfg.solve, cfg.reject, cfg.features.max_features * 2);
+            FixSolver::new(cfg.intrinsics, cfg.mount, cfg.solve, cfg.reject, cfg.features.max_features * 2);
         solver.forward = cfg.forward_reject;
         let link = AutopilotLink::new(transport, cfg.link.clone());
         Ok(Self {
@@ -224,6 +227,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             solver,
             last_range: None,
             new_range: false,
+            last_quaternion_us: None,
             prev_exposure: None,
             fused: None,
             p_ned: Vector3::zeros(),
@@ -284,10 +288,17 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     /// Drains the link and runs the sonar's schedule.
     pub fn poll_inputs(&mut self) {
         let now = self.clock.now_us();
-        let Self { link, hist, .. } = self;
+        let Self { link, hist, last_quaternion_us, .. } = self;
         link.poll(now, |t| match t {
             Telemetry::Imu(s) => hist.push_imu(&s),
-            Telemetry::Attitude(a) => hist.push_attitude(&a),
+            Telemetry::AttitudeQuaternion(a) => {
+                *last_quaternion_us = Some(now);
+                hist.push_attitude(&a);
+            }
+            // Euler attitude only while the quaternion stream is absent.
+            Telemetry::Attitude(a) if last_quaternion_us.is_none_or(|t| now.saturating_sub(t) > 200_000) => {
+                hist.push_attitude(&a)
+            }
             _ => {}
         });
         self.link.tick(now);
@@ -357,10 +368,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     pub fn step(&mut self, frames: &mut impl FrameSource) -> Option<FrameOutcome> {
         let start = Instant::now();
         self.poll_inputs();
-        let out = match frames.take() {
-            Some(f) => Some(self.process_frame(&f, start)),
-            None => None,
-        };
+        let out = frames.take().map(|f| self.process_frame(&f, start));
         self.last_compute_us = self.on_clock(start);
         out
     }
@@ -503,7 +511,8 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     fn publish(&mut self, fix: OpticalFix, start: Instant) -> FrameOutcome {
         let t_pub = self.clock.now_us() + self.on_clock(start);
         let v_int_fix = self.hist.v_int_at(fix.t_mid_us);
-        let v_int_now = self.hist.v_int_at(t_pub).or_else(|| self.hist.last_imu_us().and_then(|t| self.hist.v_int_at(t)));
+        let v_int_now =
+            self.hist.v_int_at(t_pub).or_else(|| self.hist.last_imu_us().and_then(|t| self.hist.v_int_at(t)));
         let v_now = match (v_int_fix, v_int_now) {
             (Some(a), Some(b)) => fix.v_ned + (b - a),
             _ => fix.v_ned,

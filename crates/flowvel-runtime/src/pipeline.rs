@@ -3,8 +3,8 @@
 
 use flowvel_core::frames::{ground_normal_cam, imu_velocity};
 use flowvel_core::{
-    solve_velocity, CameraMount, CoreError, FeatureMotion, Geometry, Intrinsics, Plane, RejectConfig, RejectStats, Rejector,
-    SolveConfig,
+    solve_velocity, CameraMount, CoreError, FeatureMotion, Geometry, Intrinsics, Plane, RejectConfig, RejectStats,
+    Rejector, SolveConfig,
 };
 use flowvel_vision::features::Track;
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};

@@ -85,12 +85,14 @@ impl InertialHistory {
 
     pub fn push_attitude(&mut self, a: &AttitudeSample) {
         let q = Quaternion::new(a.q_wxyz[0], a.q_wxyz[1], a.q_wxyz[2], a.q_wxyz[3]);
-        let ok = q.norm() > 1e-6 && a.rates_body.iter().all(|x| x.is_finite()) && q.coords.iter().all(|x| x.is_finite());
+        let ok =
+            q.norm() > 1e-6 && a.rates_body.iter().all(|x| x.is_finite()) && q.coords.iter().all(|x| x.is_finite());
         if !ok || self.last_attitude_us().is_some_and(|t| a.t_us <= t) {
             self.rejected += 1;
             return;
         }
-        self.att[self.att_head] = AttNode { t: a.t_us, q: UnitQuaternion::from_quaternion(q), rates: a.rates_body.into() };
+        self.att[self.att_head] =
+            AttNode { t: a.t_us, q: UnitQuaternion::from_quaternion(q), rates: a.rates_body.into() };
         self.att_head = (self.att_head + 1) % ATT_RING;
         self.att_len = (self.att_len + 1).min(ATT_RING);
     }

@@ -47,7 +47,8 @@ fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::new(1000);
-    if let Ok(style) = ProgressStyle::with_template("{prefix:>12} [{bar:40}] {percent:>3}% {elapsed_precise} eta {eta}") {
+    if let Ok(style) = ProgressStyle::with_template("{prefix:>12} [{bar:40}] {percent:>3}% {elapsed_precise} eta {eta}")
+    {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_prefix(label.to_string());
@@ -86,11 +87,22 @@ fn print_summary(s: &FlightSummary) {
     p("IMU alone, RMS [m/s]", &s.imu_only_rms_m_s);
     println!(
         "  timing [ms] ({}):",
-        if s.timing_faithful { format!("timing-faithful, cpu-scale {}", s.cpu_scale) } else { "measured, deterministic clock".into() }
+        if s.timing_faithful {
+            format!("timing-faithful, cpu-scale {}", s.cpu_scale)
+        } else {
+            "measured, deterministic clock".into()
+        }
     );
     for st in Stage::ALL {
         if let Some(t) = s.time_ms.get(st.name()) {
-            println!("    {:<8} median {:>7.3}  p90 {:>7.3}  p99 {:>7.3}  max {:>7.3}", st.name(), t.median, t.p90, t.p99, t.max);
+            println!(
+                "    {:<8} median {:>7.3}  p90 {:>7.3}  p99 {:>7.3}  max {:>7.3}",
+                st.name(),
+                t.median,
+                t.p90,
+                t.p99,
+                t.max
+            );
         }
     }
     println!(
@@ -148,7 +160,8 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
             series: vec![
                 Series::new("truth", COLORS[6], sm.iter().map(|x| (x.t_s, x.v_true[k], 0.0)).collect()),
                 Series::new("estimate", COLORS[k], sm.iter().map(|x| (x.t_s, x.v_est[k], 0.0)).collect()),
-                Series::new("IMU alone", COLORS[4], sm.iter().map(|x| (x.t_s, x.v_imu_only[k], 0.0)).collect()).dashed(),
+                Series::new("IMU alone", COLORS[4], sm.iter().map(|x| (x.t_s, x.v_imu_only[k], 0.0)).collect())
+                    .dashed(),
             ],
         }));
     }
@@ -161,10 +174,17 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
         series: axes
             .iter()
             .enumerate()
-            .map(|(k, ax)| Series::new(*ax, COLORS[k], sm.iter().map(|x| (x.t_s, x.v_est[k] - x.v_true[k], 0.0)).collect()))
+            .map(|(k, ax)| {
+                Series::new(*ax, COLORS[k], sm.iter().map(|x| (x.t_s, x.v_est[k] - x.v_true[k], 0.0)).collect())
+            })
             .collect(),
     });
-    save_png(&dir.join("error.png"), &format!("{}: error (RMS horizontal {:.3} m/s)", s.scenario, s.rms_m_s.horizontal), &[err], 1)?;
+    save_png(
+        &dir.join("error.png"),
+        &format!("{}: error (RMS horizontal {:.3} m/s)", s.scenario, s.rms_m_s.horizontal),
+        &[err],
+        1,
+    )?;
     let fr = &log.frames;
     let total: Vec<f64> = fr.iter().map(|f| f.stage_us[Stage::Total as usize] as f64 / 1000.0).collect();
     let hi = total.iter().copied().fold(0.0f64, f64::max).max(0.1) * 1.05;
@@ -186,7 +206,11 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
                 .iter()
                 .enumerate()
                 .map(|(k, st)| {
-                    Series::new(st.name(), COLORS[k], fr.iter().map(|f| (f.t_s, f.stage_us[*st as usize] as f64 / 1000.0, 0.0)).collect())
+                    Series::new(
+                        st.name(),
+                        COLORS[k],
+                        fr.iter().map(|f| (f.t_s, f.stage_us[*st as usize] as f64 / 1000.0, 0.0)).collect(),
+                    )
                 })
                 .collect(),
         }),
@@ -198,7 +222,11 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
         ylabel: "count".into(),
         logx: false,
         series: vec![
-            Series::new("tracked into the frame", COLORS[0], fr.iter().map(|f| (f.t_s, f.tracked as f64, 0.0)).collect()),
+            Series::new(
+                "tracked into the frame",
+                COLORS[0],
+                fr.iter().map(|f| (f.t_s, f.tracked as f64, 0.0)).collect(),
+            ),
             Series::new("after top-up", COLORS[1], fr.iter().map(|f| (f.t_s, f.features as f64, 0.0)).collect()),
             Series::new("used in the fix", COLORS[2], sm.iter().map(|x| (x.t_s, x.used as f64, 0.0)).collect()),
         ],
@@ -219,16 +247,26 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
         100.0 * s.fix_rate,
         s.dropped,
         s.overruns,
-        if s.timing_faithful { format!("timing-faithful at cpu-scale {}", s.cpu_scale) } else { "deterministic clock".into() }
+        if s.timing_faithful {
+            format!("timing-faithful at cpu-scale {}", s.cpu_scale)
+        } else {
+            "deterministic clock".into()
+        }
     ));
     html.push_str("<table><tr><th></th><th>north</th><th>east</th><th>down</th><th>horizontal</th></tr>");
-    for (label, e) in [("RMS error [m/s]", &s.rms_m_s), ("max error [m/s]", &s.max_err_m_s), ("IMU alone RMS [m/s]", &s.imu_only_rms_m_s)] {
+    for (label, e) in [
+        ("RMS error [m/s]", &s.rms_m_s),
+        ("max error [m/s]", &s.max_err_m_s),
+        ("IMU alone RMS [m/s]", &s.imu_only_rms_m_s),
+    ] {
         html.push_str(&format!(
             "<tr><th>{label}</th><td>{:.4}</td><td>{:.4}</td><td>{:.4}</td><td>{:.4}</td></tr>",
             e.north, e.east, e.down, e.horizontal
         ));
     }
-    html.push_str("</table><h2>Timing [ms]</h2><table><tr><th>stage</th><th>median</th><th>p90</th><th>p99</th><th>max</th></tr>");
+    html.push_str(
+        "</table><h2>Timing [ms]</h2><table><tr><th>stage</th><th>median</th><th>p90</th><th>p99</th><th>max</th></tr>",
+    );
     for st in Stage::ALL {
         if let Some(t) = s.time_ms.get(st.name()) {
             html.push_str(&format!(
@@ -247,7 +285,8 @@ fn report(dir: &Path, log: &FlightLog, s: &FlightSummary) -> Result<()> {
         html.push_str(&format!("<h2>{f}</h2><img alt=\"{f}\" src=\"data:image/png;base64,{}\">", base64(&bytes)));
     }
     html.push_str("</body></html>\n");
-    std::fs::write(dir.join("index.html"), html).with_context(|| format!("writing {}", dir.join("index.html").display()))
+    std::fs::write(dir.join("index.html"), html)
+        .with_context(|| format!("writing {}", dir.join("index.html").display()))
 }
 
 fn escape(s: &str) -> String {
@@ -326,7 +365,8 @@ pub fn ramp_scenario(h: f64, mode: CameraMode, top: f64) -> Result<Scenario> {
     s.trajectory.final_hold_s = 0.2;
     let ramp = top * std::f64::consts::PI / (2.0 * 2.0);
     let dist = top * ramp / 2.0 * 1.02;
-    s.trajectory.legs = vec![flowvel_hil::scenario::LegSection { to: [dist * 2.0, 0.0, h], speed: top, yaw_deg: None, hold_s: 0.0 }];
+    s.trajectory.legs =
+        vec![flowvel_hil::scenario::LegSection { to: [dist * 2.0, 0.0, h], speed: top, yaw_deg: None, hold_s: 0.0 }];
     // Stop the flight at the top of the ramp.
     s.duration_s = 1.0 + ramp;
     s.validate()?;
@@ -383,7 +423,10 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
     }
     println!("reference: thesis 2.9 d (Pi 3B, Python/OpenCV); PX4FLOW 2.4 d (4 px x 400 Hz / 667 px)");
     if let Some(p) = &a.json {
-        write_json(p, &VmaxReport { points, thesis_over_d: 2.9, px4flow_over_d: 4.0 * 400.0 / 667.0, cpu_scale: a.cpu_scale })?;
+        write_json(
+            p,
+            &VmaxReport { points, thesis_over_d: 2.9, px4flow_over_d: 4.0 * 400.0 / 667.0, cpu_scale: a.cpu_scale },
+        )?;
     }
     Ok(())
 }

@@ -7,9 +7,12 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod camera;
+mod cmd_doctor;
 mod cmd_hil;
 mod cmd_solve;
 mod cmd_track;
+mod config;
 mod csvin;
 mod plot;
 mod study;
@@ -35,6 +38,47 @@ enum Command {
     Hil(cmd_hil::HilArgs),
     /// Measure the largest speed still measured within 10 % per height and camera mode.
     Vmax(cmd_hil::VmaxArgs),
+    /// Check the wiring: autopilot link, sonar, camera, rates and values; ArduPilot parameters.
+    Doctor(cmd_doctor::DoctorArgs),
+    /// Validate a configuration file, or print the documented default.
+    Config(ConfigArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ConfigArgs {
+    #[command(subcommand)]
+    what: ConfigCmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum ConfigCmd {
+    /// Validate FILE: every problem is listed with its field.
+    Check { file: std::path::PathBuf },
+    /// Print the documented default configuration.
+    Default,
+}
+
+fn config_cmd(a: &ConfigArgs) -> anyhow::Result<()> {
+    match &a.what {
+        ConfigCmd::Check { file } => {
+            let c = config::Config::load(file)?;
+            c.runtime()?;
+            println!(
+                "{}: ok (output {}, camera {} {}x{} at {} fps)",
+                file.display(),
+                c.autopilot.output,
+                c.camera.mode,
+                c.camera.width,
+                c.camera.height,
+                c.camera.fps
+            );
+            Ok(())
+        }
+        ConfigCmd::Default => {
+            print!("{}", config::DEFAULT_TOML);
+            Ok(())
+        }
+    }
 }
 
 fn main() -> ExitCode {
@@ -46,6 +90,12 @@ fn main() -> ExitCode {
         Command::TrackSeq(a) => cmd_track::track_seq(a),
         Command::Hil(a) => cmd_hil::run(a),
         Command::Vmax(a) => cmd_hil::vmax(a),
+        Command::Doctor(a) => match cmd_doctor::run(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::from(2),
+            Err(e) => Err(e),
+        },
+        Command::Config(a) => config_cmd(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,217 @@
+//! flowvel-camera: the Pi Camera v2 (IMX219) frame source on libcamera.
+//!
+//! With the cargo feature `libcamera` (libcamera >= 0.4, libclang at build
+//! time) it configures a YUV420 stream at the requested size and rate,
+//! chooses the sensor mode explicitly (full-FOV 2x2-binned vs cropped
+//! high-rate, SPEC section 12), fixes exposure and gain for flight, and
+//! hands each frame's Y plane (zero-copy, from the mapped buffer) with its
+//! SensorTimestamp. Only the newest completed frame is delivered; older ones
+//! are re-queued at once and counted as dropped (a bounded queue, never a
+//! backlog). Without the feature every entry point returns
+//! [`CameraError::NotCompiled`], so the binary can say so clearly.
+
+use std::fmt;
+
+/// The IMX219 sensor modes the loop uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SensorMode {
+    /// 1640x1232, 2x2 binned, full 62.2 x 48.8 deg field, up to 41 fps.
+    Binned,
+    /// 1280x960 centre crop binned 2x2 to 640x480: 26.5 x 20.1 deg, up to 206 fps.
+    Cropped,
+}
+
+impl SensorMode {
+    /// Sensor output size and analogue crop (x, y, w, h) on the 3280x2464 array.
+    pub fn geometry(self) -> ((u32, u32), (i32, i32, u32, u32)) {
+        match self {
+            Self::Binned => ((1640, 1232), (0, 0, 3280, 2464)),
+            Self::Cropped => ((640, 480), (1000, 752, 1280, 960)),
+        }
+    }
+    pub fn max_fps(self) -> f64 {
+        match self {
+            Self::Binned => 41.0,
+            Self::Cropped => 206.0,
+        }
+    }
+}
+
+/// What to ask the camera for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamRequest {
+    pub mode: SensorMode,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    /// Fixed exposure, µs (0 = automatic).
+    pub exposure_us: u32,
+    /// Fixed analogue gain (0 = automatic).
+    pub gain: f64,
+    /// Buffers in flight.
+    pub buffers: u32,
+}
+
+impl StreamRequest {
+    /// From the config's mode name ("binned" or "cropped").
+    pub fn from_mode(mode: &str, width: u32, height: u32, fps: f64) -> Self {
+        let mode = if mode == "cropped" { SensorMode::Cropped } else { SensorMode::Binned };
+        Self { mode, width, height, fps, exposure_us: 0, gain: 0.0, buffers: 4 }
+    }
+    pub fn with_exposure(mut self, exposure_us: u32, gain: f64) -> Self {
+        self.exposure_us = exposure_us;
+        self.gain = gain;
+        self
+    }
+}
+
+/// One frame: the Y (grey) plane, borrowed from the camera's buffer.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    /// Start of exposure, ns, CLOCK_BOOTTIME-like (libcamera's SensorTimestamp).
+    pub sensor_timestamp_ns: u64,
+    pub sequence: u32,
+    pub y: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+    pub stride: u32,
+}
+
+/// What a capture run saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CaptureStats {
+    pub frames: u64,
+    pub dropped: u64,
+    pub mean_interval_ms: f64,
+    /// Standard deviation of the timestamp intervals.
+    pub jitter_ms: f64,
+    pub width: u32,
+    pub height: u32,
+    pub stride: u32,
+}
+
+impl fmt::Display for CaptureStats {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let fps = if self.mean_interval_ms > 0.0 { 1000.0 / self.mean_interval_ms } else { 0.0 };
+        write!(
+            f,
+            "{}x{} (stride {}): {} frames at {:.1} fps, timestamp jitter {:.3} ms, {} dropped",
+            self.width, self.height, self.stride, self.frames, fps, self.jitter_ms, self.dropped
+        )
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("camera backend not compiled in: build with `--features libcamera` on the Pi")]
+    NotCompiled,
+    #[error("no camera found (is the ribbon in, camera_auto_detect=1 set, and the user in group video?)")]
+    NoCamera,
+    #[error("camera: {0}")]
+    Backend(String),
+    #[error("requested {width}x{height} at {fps} fps is not possible in the {mode:?} mode")]
+    Unsupported { width: u32, height: u32, fps: f64, mode: SensorMode },
+    #[error("no frame within {0} s")]
+    Timeout(f64),
+}
+
+/// Running interval statistics (Welford).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct IntervalStats {
+    last_ns: Option<u64>,
+    n: u64,
+    mean: f64,
+    m2: f64,
+}
+
+impl IntervalStats {
+    pub fn add(&mut self, t_ns: u64) {
+        if let Some(l) = self.last_ns {
+            let d = t_ns.saturating_sub(l) as f64 * 1e-6;
+            self.n += 1;
+            let delta = d - self.mean;
+            self.mean += delta / self.n as f64;
+            self.m2 += delta * (d - self.mean);
+        }
+        self.last_ns = Some(t_ns);
+    }
+    pub fn mean_ms(&self) -> f64 {
+        self.mean
+    }
+    pub fn jitter_ms(&self) -> f64 {
+        if self.n < 2 {
+            0.0
+        } else {
+            (self.m2 / (self.n - 1) as f64).sqrt()
+        }
+    }
+}
+
+#[cfg(feature = "libcamera")]
+mod backend;
+
+/// Captures frames and calls `on_frame` with each newest one until it
+/// returns false or `seconds` pass (0 = no limit).
+pub fn capture(
+    req: &StreamRequest,
+    seconds: f64,
+    on_frame: impl FnMut(&Frame<'_>) -> bool,
+) -> Result<CaptureStats, CameraError> {
+    validate(req)?;
+    #[cfg(feature = "libcamera")]
+    {
+        backend::capture(req, seconds, on_frame)
+    }
+    #[cfg(not(feature = "libcamera"))]
+    {
+        let _ = (seconds, on_frame);
+        Err(CameraError::NotCompiled)
+    }
+}
+
+/// Opens the camera for a short capture and reports rate and jitter (the doctor).
+pub fn probe(req: &StreamRequest, seconds: f64) -> Result<CaptureStats, CameraError> {
+    capture(req, seconds, |_| true)
+}
+
+fn validate(req: &StreamRequest) -> Result<(), CameraError> {
+    let ((w, h), _) = req.mode.geometry();
+    if !(req.fps > 0.0 && req.fps <= req.mode.max_fps())
+        || req.width > w
+        || req.height > h
+        || req.width == 0
+        || req.height == 0
+    {
+        return Err(CameraError::Unsupported { width: req.width, height: req.height, fps: req.fps, mode: req.mode });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_and_requests() {
+        let r = StreamRequest::from_mode("cropped", 640, 480, 200.0);
+        assert_eq!(r.mode, SensorMode::Cropped);
+        assert!(validate(&r).is_ok());
+        let r = StreamRequest::from_mode("binned", 640, 480, 60.0);
+        assert!(matches!(validate(&r), Err(CameraError::Unsupported { .. })));
+        #[cfg(not(feature = "libcamera"))]
+        assert!(matches!(
+            probe(&StreamRequest::from_mode("binned", 640, 480, 30.0), 0.1),
+            Err(CameraError::NotCompiled)
+        ));
+    }
+
+    #[test]
+    fn interval_statistics() {
+        let mut s = IntervalStats::default();
+        for (k, j) in [0u64, 1, 0, 1, 0].iter().enumerate() {
+            s.add(k as u64 * 33_000_000 + j * 1_000_000);
+        }
+        assert!((s.mean_ms() - 33.0).abs() < 1e-9);
+        assert!(s.jitter_ms() > 1.0);
+    }
+}

@@ -1,0 +1,331 @@
+//! `flowvel doctor`: for the person wiring the drone. Opens the autopilot
+//! link, the sonar bus and the camera, sends our heartbeat and the
+//! message-interval requests, and reports what answered, at what rate, with
+//! the last values in SI units, and the ArduPilot parameters the output
+//! mode needs. Exits non-zero when a required part is missing.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use clap::Args;
+use flowvel_mavlink::{message_name, AutopilotLink, Connection, OutputMode, Telemetry, Transport};
+use flowvel_msgs::{Clock, MonotonicClock};
+use serde::Serialize;
+
+use crate::config::Config;
+
+#[derive(Debug, Args)]
+pub struct DoctorArgs {
+    /// Flight configuration (TOML); without it only --autopilot is checked.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Autopilot connection, overriding the config's (e.g. serial:/dev/serial0:921600, tcpout:127.0.0.1:5760).
+    #[arg(long)]
+    pub autopilot: Option<String>,
+    /// How long to listen, seconds.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Print one JSON object instead of the text report.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Default, Serialize)]
+struct ImuOut {
+    accel_m_s2: Option<[f64; 3]>,
+    gyro_rad_s: Option<[f64; 3]>,
+}
+
+#[derive(Debug, Default, Serialize)]
+struct AutopilotOut {
+    configured: bool,
+    ok: bool,
+    address: String,
+    connected: bool,
+    heartbeat: bool,
+    system_id: Option<u8>,
+    armed: bool,
+    rates_hz: BTreeMap<String, f64>,
+    requested_hz: BTreeMap<String, f64>,
+    attitude_quaternion: Option<[f64; 4]>,
+    attitude_rpy_rad: Option<[f64; 3]>,
+    body_rates_rad_s: Option<[f64; 3]>,
+    imu: ImuOut,
+    bad_frames: u64,
+    garbage_bytes: u64,
+    interval_requests: u64,
+    commands_acked: u64,
+    timesync_round_trips: u64,
+    clock_offset_us: Option<i64>,
+    error: Option<String>,
+}
+
+#[derive(Debug, Default, Serialize)]
+struct SonarOut {
+    configured: bool,
+    ok: bool,
+    bus: String,
+    address: u8,
+    readings: u32,
+    last_range_m: Option<f64>,
+    nacks: u32,
+    error: Option<String>,
+}
+
+#[derive(Debug, Default, Serialize)]
+struct CameraOut {
+    configured: bool,
+    ok: bool,
+    mode: String,
+    error: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct Param {
+    name: &'static str,
+    value: &'static str,
+    why: &'static str,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    ok: bool,
+    autopilot: AutopilotOut,
+    sonar: SonarOut,
+    camera: CameraOut,
+    output_mode: &'static str,
+    ardupilot_params: Vec<Param>,
+}
+
+fn check_autopilot(addr: &str, cfg: &Config, seconds: f64) -> AutopilotOut {
+    let mut out = AutopilotOut { configured: true, address: addr.to_string(), ..Default::default() };
+    let conn = match Connection::open(addr) {
+        Ok(c) => c,
+        Err(e) => {
+            out.error = Some(e.to_string());
+            return out;
+        }
+    };
+    let link_cfg = cfg.link();
+    for (id, hz) in &link_cfg.requests {
+        out.requested_hz.insert(message_name(*id).to_string(), *hz);
+    }
+    let mut link = AutopilotLink::new(conn, link_cfg);
+    let clock = MonotonicClock::new();
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    let mut last_q = None;
+    let mut last_rpy = None;
+    let mut rates_q = None;
+    let mut rates_e = None;
+    let mut imu = None;
+    while Instant::now() < end {
+        let now = clock.now_us();
+        link.poll(now, |t| match t {
+            Telemetry::AttitudeQuaternion(a) => {
+                last_q = Some(a.q_wxyz);
+                rates_q = Some(a.rates_body);
+            }
+            Telemetry::Attitude(a) => {
+                last_rpy = Some(flowvel_mavlink::telemetry::euler_from_quat(a.q_wxyz));
+                rates_e = Some(a.rates_body);
+            }
+            Telemetry::Imu(s) => imu = Some(s),
+            _ => {}
+        });
+        link.tick(now);
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    let st = link.stats();
+    out.connected = link.transport().is_connected();
+    out.heartbeat = st.autopilot_heartbeats > 0;
+    out.system_id = link.autopilot().map(|a| a.0);
+    out.armed = st.armed;
+    for r in link.rates() {
+        out.rates_hz.insert(message_name(r.id).to_string(), r.mean_hz());
+    }
+    out.attitude_quaternion = last_q;
+    out.attitude_rpy_rad = last_rpy;
+    out.body_rates_rad_s = rates_q.or(rates_e);
+    out.imu = ImuOut { accel_m_s2: imu.map(|s| s.accel_body), gyro_rad_s: imu.map(|s| s.gyro_body) };
+    out.bad_frames = st.parser.bad_frames();
+    out.garbage_bytes = st.parser.garbage_bytes;
+    out.interval_requests = st.interval_requests;
+    out.commands_acked = st.commands_acked;
+    out.timesync_round_trips = link.timesync().round_trips;
+    out.clock_offset_us = link.timesync().offset_us();
+    out.error = link.transport().last_error.clone().filter(|_| !out.heartbeat);
+    out.ok = out.heartbeat && (last_q.is_some() || last_rpy.is_some()) && imu.is_some();
+    out
+}
+
+#[cfg(target_os = "linux")]
+fn check_sonar(cfg: &Config, seconds: f64) -> SonarOut {
+    use flowvel_sonar::{MaxSonar, Reading};
+    let s = &cfg.sonar;
+    let mut out = SonarOut { configured: true, bus: s.bus.clone(), address: s.address, ..Default::default() };
+    let bus = match linux_embedded_hal::I2cdev::new(&s.bus) {
+        Ok(b) => b,
+        Err(e) => {
+            out.error = Some(format!("cannot open {}: {e}", s.bus));
+            return out;
+        }
+    };
+    let clock = MonotonicClock::new();
+    let mut sonar = MaxSonar::new(bus, s.address, clock.now_us());
+    let end = Instant::now() + Duration::from_secs_f64(seconds.min(3.0));
+    while Instant::now() < end {
+        if let Ok(Some(Reading::Range(r) | Reading::BelowMinimum(r))) = sonar.poll(clock.now_us()) {
+            out.last_range_m = Some(r.range_m());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let st = sonar.stats();
+    out.readings = st.ranges + st.below_minimum + st.no_echo;
+    out.nacks = st.nacks;
+    out.ok = out.readings > 0 && !sonar.is_dead(clock.now_us());
+    if !out.ok && out.error.is_none() {
+        out.error = Some(format!(
+            "no reading from {:#04x} on {} ({} NACKs): check wiring, address and the 50 kHz bus clock",
+            s.address, s.bus, st.nacks
+        ));
+    }
+    out
+}
+
+#[cfg(not(target_os = "linux"))]
+fn check_sonar(cfg: &Config, _seconds: f64) -> SonarOut {
+    SonarOut {
+        configured: true,
+        bus: cfg.sonar.bus.clone(),
+        address: cfg.sonar.address,
+        error: Some("I2C needs Linux".into()),
+        ..Default::default()
+    }
+}
+
+fn check_camera(cfg: &Config, seconds: f64) -> CameraOut {
+    let mut out = CameraOut { configured: true, mode: cfg.camera.mode.clone(), ..Default::default() };
+    match crate::camera::probe(cfg, seconds.min(3.0)) {
+        Ok(summary) => {
+            out.ok = true;
+            out.error = None;
+            out.mode = summary;
+        }
+        Err(e) => out.error = Some(format!("{e:#}")),
+    }
+    out
+}
+
+pub fn run(a: &DoctorArgs) -> Result<bool> {
+    anyhow::ensure!(a.seconds.is_finite() && a.seconds > 0.0, "--seconds must be positive, got {}", a.seconds);
+    let cfg = match &a.config {
+        Some(p) => Some(Config::load(p)?),
+        None => None,
+    };
+    let base = cfg.clone().unwrap_or_default();
+    let addr = a.autopilot.clone().or_else(|| cfg.as_ref().map(|c| c.autopilot.connection.clone()));
+    if let Some(addr) = &addr {
+        flowvel_mavlink::Address::parse(addr)?;
+    }
+    let autopilot = match &addr {
+        Some(addr) => check_autopilot(addr, &base, a.seconds),
+        None => {
+            AutopilotOut { error: Some("not configured (give --autopilot or --config)".into()), ..Default::default() }
+        }
+    };
+    let sonar = match &cfg {
+        Some(c) if c.sonar.enabled => check_sonar(c, a.seconds),
+        _ => SonarOut { error: Some("not configured".into()), ..Default::default() },
+    };
+    let camera = match &cfg {
+        Some(c) if c.camera.enabled => check_camera(c, a.seconds),
+        _ => CameraOut { error: Some("not configured".into()), ..Default::default() },
+    };
+    let mode = OutputMode::parse(&base.autopilot.output).unwrap_or(OutputMode::VisionSpeed);
+    // Required: the autopilot always; the sonar and camera when configured.
+    let ok = autopilot.ok && (!sonar.configured || sonar.ok) && (!camera.configured || camera.ok);
+    let report = Report {
+        ok,
+        autopilot,
+        sonar,
+        camera,
+        output_mode: mode.name(),
+        ardupilot_params: mode
+            .ardupilot_params()
+            .iter()
+            .map(|&(name, value, why)| Param { name, value, why })
+            .collect(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_text(&report);
+    }
+    Ok(ok)
+}
+
+fn mark(ok: bool, configured: bool) -> &'static str {
+    match (configured, ok) {
+        (false, _) => "--",
+        (true, true) => "OK",
+        (true, false) => "FAIL",
+    }
+}
+
+fn print_text(r: &Report) {
+    let a = &r.autopilot;
+    println!("[{}] autopilot {}", mark(a.ok, a.configured), a.address);
+    if a.configured {
+        println!(
+            "      heartbeat {} (system {:?}, armed {}), bad frames {}, interval requests {} ({} acked), time sync {} round trips, offset {:?} us",
+            a.heartbeat, a.system_id, a.armed, a.bad_frames, a.interval_requests, a.commands_acked, a.timesync_round_trips, a.clock_offset_us
+        );
+        for (name, hz) in &a.rates_hz {
+            let req = a.requested_hz.get(name).copied().unwrap_or(0.0);
+            let short = req > 0.0 && *hz < 0.9 * req;
+            println!(
+                "      {name:<20} {hz:>7.1} Hz{}",
+                if req > 0.0 {
+                    format!(" (requested {req:.0}){}", if short { "  SHORT" } else { "" })
+                } else {
+                    String::new()
+                }
+            );
+        }
+        if let Some(q) = a.attitude_quaternion {
+            println!("      attitude q [w,x,y,z] {q:.4?}");
+        }
+        if let Some(e) = a.attitude_rpy_rad {
+            println!("      attitude roll/pitch/yaw [rad] {e:.4?}");
+        }
+        if let Some(w) = a.body_rates_rad_s {
+            println!("      body rates [rad/s] {w:.4?}");
+        }
+        if let (Some(f), Some(g)) = (a.imu.accel_m_s2, a.imu.gyro_rad_s) {
+            println!("      IMU accel [m/s2] {f:.3?}  gyro [rad/s] {g:.4?}");
+        }
+    }
+    if let Some(e) = &a.error {
+        println!("      {e}");
+    }
+    let s = &r.sonar;
+    println!("[{}] sonar {} {:#04x}", mark(s.ok, s.configured), s.bus, s.address);
+    if s.configured {
+        println!("      readings {}, last range {:?} m, NACKs {}", s.readings, s.last_range_m, s.nacks);
+    }
+    if let Some(e) = &s.error {
+        println!("      {e}");
+    }
+    let c = &r.camera;
+    println!("[{}] camera {}", mark(c.ok, c.configured), c.mode);
+    if let Some(e) = &c.error {
+        println!("      {e}");
+    }
+    println!("ArduPilot parameters for output mode {}:", r.output_mode);
+    for p in &r.ardupilot_params {
+        println!("      {:<16} = {:<5}  {}", p.name, p.value, p.why);
+    }
+    println!("{}", if r.ok { "all required parts answered" } else { "a required part is missing (see FAIL above)" });
+}

@@ -1,0 +1,355 @@
+//! The flight configuration file (TOML). Every field has a default; a file
+//! states only what differs. `flowvel config default` prints the full
+//! documented file, `flowvel config check FILE` validates one.
+
+use anyhow::{bail, Result};
+use flowvel_core::{CameraMount, Distortion, Intrinsics, RejectConfig, SolveConfig, SonarMount};
+use flowvel_hil::scenario::CameraMode;
+use flowvel_mavlink::{Address, LinkConfig, OutputMode};
+use flowvel_runtime::RuntimeConfig;
+use flowvel_vision::features::FeatureSetParams;
+use flowvel_vision::lk::LkParams;
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// The documented default file; kept in sync by a test that parses it and
+/// compares with `Config::default()`.
+pub const DEFAULT_TOML: &str = include_str!("../../../scripts/flowvel.toml");
+
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub camera: CameraCfg,
+    pub sonar: SonarCfg,
+    pub autopilot: AutopilotCfg,
+    pub mount: MountCfg,
+    pub pipeline: PipelineCfg,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraCfg {
+    pub enabled: bool,
+    /// "binned" (full FOV, <= 41 fps) or "cropped" (26.5 x 20.1 deg, <= 206 fps).
+    pub mode: String,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    /// Fixed exposure, µs; 0 lets the camera choose (not recommended in flight).
+    pub exposure_us: u32,
+    /// Fixed analogue gain; 0 = automatic.
+    pub gain: f64,
+    /// Calibrated intrinsics; 0 for fx takes the mode's nominal pinhole.
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// OpenCV radial-tangential distortion k1, k2, p1, p2, k3.
+    pub distortion: [f64; 5],
+    /// Frames queued at most before the oldest is dropped.
+    pub queue: usize,
+}
+
+impl Default for CameraCfg {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            mode: "binned".into(),
+            width: 640,
+            height: 480,
+            fps: 30.0,
+            exposure_us: 4000,
+            gain: 2.0,
+            fx: 0.0,
+            fy: 0.0,
+            cx: 0.0,
+            cy: 0.0,
+            distortion: [0.0; 5],
+            queue: 2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SonarCfg {
+    pub enabled: bool,
+    pub bus: String,
+    /// 7-bit address (0x70 = 112 by default).
+    pub address: u8,
+    /// T2: sonar origin relative to the camera, camera axes, m.
+    pub offset_m: [f64; 3],
+    /// Half opening of the beam, degrees.
+    pub cone_deg: f64,
+}
+
+impl Default for SonarCfg {
+    fn default() -> Self {
+        Self { enabled: true, bus: "/dev/i2c-1".into(), address: 0x70, offset_m: [0.03, 0.0, 0.0], cone_deg: 10.0 }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct AutopilotCfg {
+    /// serial:PATH:BAUD, tcpout:HOST:PORT, tcpin:, udpin:, udpout:
+    pub connection: String,
+    /// "vision-speed", "odometry" or "optical-flow".
+    pub output: String,
+    pub attitude_quaternion_hz: f64,
+    pub raw_imu_hz: f64,
+    pub attitude_hz: f64,
+}
+
+impl Default for AutopilotCfg {
+    fn default() -> Self {
+        Self {
+            connection: "serial:/dev/serial0:921600".into(),
+            output: "vision-speed".into(),
+            attitude_quaternion_hz: 100.0,
+            raw_imu_hz: 200.0,
+            attitude_hz: 50.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MountCfg {
+    /// T1: camera origin relative to the IMU, body FRD, m.
+    pub lever_arm_m: [f64; 3],
+    /// Rotation of the image about the optical axis, degrees: 0 = image top
+    /// towards the nose.
+    pub camera_yaw_deg: f64,
+}
+
+impl Default for MountCfg {
+    fn default() -> Self {
+        Self { lever_arm_m: [0.05, 0.0, 0.03], camera_yaw_deg: 0.0 }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineCfg {
+    pub max_features: usize,
+    pub reject: bool,
+    pub forward_reject: bool,
+    pub predict: bool,
+    pub window: usize,
+    pub levels: usize,
+    /// Share of the frame interval after which top-up detection waits for a later frame.
+    pub detect_fraction: f64,
+    pub imu_stale_ms: f64,
+    pub sonar_stale_ms: f64,
+    /// Largest accepted plane tilt, degrees.
+    pub max_tilt_deg: f64,
+}
+
+impl Default for PipelineCfg {
+    fn default() -> Self {
+        Self {
+            max_features: 100,
+            reject: true,
+            forward_reject: false,
+            predict: true,
+            window: 21,
+            levels: 3,
+            detect_fraction: 0.6,
+            imu_stale_ms: 100.0,
+            sonar_stale_ms: 400.0,
+            max_tilt_deg: 60.0,
+        }
+    }
+}
+
+impl Config {
+    pub fn parse(text: &str) -> Result<Self> {
+        let c: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let problems = c.problems();
+        if !problems.is_empty() {
+            bail!("{} problem(s):\n  {}", problems.len(), problems.join("\n  "));
+        }
+        Ok(c)
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e:#}", path.display()))
+    }
+
+    pub fn mode(&self) -> Option<CameraMode> {
+        match self.camera.mode.as_str() {
+            "binned" => Some(CameraMode::Binned),
+            "cropped" => Some(CameraMode::Cropped),
+            _ => None,
+        }
+    }
+
+    /// Every problem, each naming its field (not just the first).
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        let c = &self.camera;
+        match self.mode() {
+            None => p.push(format!("camera.mode = {:?}: expected \"binned\" or \"cropped\"", c.mode)),
+            Some(m) if !(c.fps > 0.0 && c.fps <= m.max_fps()) => {
+                p.push(format!("camera.fps = {}: the {} mode gives at most {} fps", c.fps, m.name(), m.max_fps()))
+            }
+            _ => {}
+        }
+        if c.width < 64 || c.height < 48 || c.width > 1640 || c.height > 1232 {
+            p.push(format!("camera.width/height = {}x{}: must be within 64x48 .. 1640x1232", c.width, c.height));
+        }
+        if c.fx < 0.0 || (c.fx > 0.0 && !(c.fy > 0.0 && c.cx > 0.0 && c.cy > 0.0)) {
+            p.push("camera.fx/fy/cx/cy: all four positive (calibrated) or fx = 0 (nominal)".into());
+        }
+        if c.queue == 0 || c.queue > 8 {
+            p.push(format!("camera.queue = {}: 1..8", c.queue));
+        }
+        if !c.gain.is_finite() || c.gain < 0.0 {
+            p.push(format!("camera.gain = {}: >= 0", c.gain));
+        }
+        let s = &self.sonar;
+        if s.enabled && (s.address < 0x08 || s.address > 0x77) {
+            p.push(format!("sonar.address = {:#x}: a 7-bit address within 0x08..0x77", s.address));
+        }
+        if !(0.0..=45.0).contains(&s.cone_deg) {
+            p.push(format!("sonar.cone_deg = {}: 0..45", s.cone_deg));
+        }
+        if let Err(e) = Address::parse(&self.autopilot.connection) {
+            p.push(format!("autopilot.connection: {e}"));
+        }
+        if OutputMode::parse(&self.autopilot.output).is_none() {
+            p.push(format!(
+                "autopilot.output = {:?}: expected vision-speed, odometry or optical-flow",
+                self.autopilot.output
+            ));
+        }
+        for (v, f) in [
+            (self.autopilot.attitude_quaternion_hz, "autopilot.attitude_quaternion_hz"),
+            (self.autopilot.raw_imu_hz, "autopilot.raw_imu_hz"),
+            (self.autopilot.attitude_hz, "autopilot.attitude_hz"),
+        ] {
+            if !(v.is_finite() && (0.0..=1000.0).contains(&v)) {
+                p.push(format!("{f} = {v}: 0..1000 Hz"));
+            }
+        }
+        if self.mount.lever_arm_m.iter().any(|x| !x.is_finite() || x.abs() > 2.0) {
+            p.push("mount.lever_arm_m: each component finite, within +-2 m".into());
+        }
+        let q = &self.pipeline;
+        if q.max_features < 8 || q.max_features > 1000 {
+            p.push(format!("pipeline.max_features = {}: 8..1000", q.max_features));
+        }
+        if q.window < 5 || q.window % 2 == 0 || q.window > 61 {
+            p.push(format!("pipeline.window = {}: odd, 5..61", q.window));
+        }
+        if q.levels > 5 {
+            p.push(format!("pipeline.levels = {}: 0..5", q.levels));
+        }
+        if !(0.0..=1.0).contains(&q.detect_fraction) {
+            p.push(format!("pipeline.detect_fraction = {}: 0..1", q.detect_fraction));
+        }
+        if !(q.imu_stale_ms > 0.0 && q.sonar_stale_ms > 0.0) {
+            p.push("pipeline.imu_stale_ms / sonar_stale_ms: > 0".into());
+        }
+        if !(q.max_tilt_deg > 0.0 && q.max_tilt_deg < 90.0) {
+            p.push(format!("pipeline.max_tilt_deg = {}: 0..90", q.max_tilt_deg));
+        }
+        p
+    }
+
+    pub fn intrinsics(&self) -> Result<Intrinsics> {
+        let c = &self.camera;
+        let mode = self.mode().unwrap_or(CameraMode::Binned);
+        let mut k = if c.fx > 0.0 {
+            Intrinsics { fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy, width: c.width, height: c.height, distortion: None }
+        } else {
+            Intrinsics::pinhole(mode.focal_px(c.width), c.width, c.height).map_err(|e| anyhow::anyhow!("{e}"))?
+        };
+        let d = c.distortion;
+        if d.iter().any(|x| *x != 0.0) {
+            k.distortion = Some(Distortion { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] });
+        }
+        k.validate().map_err(|e| anyhow::anyhow!("camera intrinsics: {e}"))?;
+        Ok(k)
+    }
+
+    pub fn link(&self) -> LinkConfig {
+        let a = &self.autopilot;
+        LinkConfig {
+            requests: vec![
+                (flowvel_mavlink::link::ATTITUDE_QUATERNION, a.attitude_quaternion_hz),
+                (flowvel_mavlink::link::RAW_IMU, a.raw_imu_hz),
+                (flowvel_mavlink::link::ATTITUDE, a.attitude_hz),
+                (flowvel_mavlink::link::SYSTEM_TIME, 1.0),
+            ],
+            ..LinkConfig::default()
+        }
+    }
+
+    /// The loop's configuration on the target (compute takes real time).
+    pub fn runtime(&self) -> Result<RuntimeConfig> {
+        let c = &self.camera;
+        let q = &self.pipeline;
+        let mut mount = CameraMount::nadir(Vector3::from(self.mount.lever_arm_m));
+        if self.mount.camera_yaw_deg != 0.0 {
+            let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.mount.camera_yaw_deg.to_radians());
+            mount.r_cam_body = r * mount.r_cam_body;
+        }
+        let solve = SolveConfig { max_tilt: q.max_tilt_deg.to_radians(), ..SolveConfig::default() };
+        Ok(RuntimeConfig {
+            intrinsics: self.intrinsics()?,
+            mount,
+            sonar_mount: SonarMount::along_optical_axis(
+                Vector3::from(self.sonar.offset_m),
+                self.sonar.cone_deg.to_radians(),
+            ),
+            features: FeatureSetParams {
+                max_features: q.max_features,
+                lk: LkParams { window: q.window, max_level: q.levels, ..LkParams::default() },
+                ..FeatureSetParams::default()
+            },
+            reject: q.reject.then(|| RejectConfig { solve, ..RejectConfig::default() }),
+            solve,
+            output: OutputMode::parse(&self.autopilot.output).unwrap_or(OutputMode::VisionSpeed),
+            frame_interval_us: (1e6 / c.fps).round() as u64,
+            detect_fraction: q.detect_fraction,
+            cpu_scale: 1.0,
+            compute_takes_time: true,
+            exposure_offset_us: u64::from(c.exposure_us) / 2,
+            predict: q.predict,
+            forward_reject: q.forward_reject,
+            imu_stale_us: (q.imu_stale_ms * 1000.0) as u64,
+            sonar_stale_us: (q.sonar_stale_ms * 1000.0) as u64,
+            max_gap_frames: 6,
+            link: self.link(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn documented_default_file_is_the_default() {
+        let c = Config::parse(DEFAULT_TOML).unwrap();
+        assert_eq!(c, Config::default());
+        c.runtime().unwrap();
+    }
+
+    #[test]
+    fn every_problem_is_named() {
+        let e = Config::parse(
+            "[camera]\nmode = \"wide\"\n[autopilot]\nconnection = \"/dev/ttyAMA0\"\noutput = \"gps\"\n[pipeline]\nwindow = 20\n",
+        )
+        .unwrap_err()
+        .to_string();
+        for f in ["camera.mode", "autopilot.connection", "autopilot.output", "pipeline.window"] {
+            assert!(e.contains(f), "{f} missing in: {e}");
+        }
+        let e = Config::parse("[camera]\nfsp = 30\n").unwrap_err().to_string();
+        assert!(e.contains("fsp"), "{e}");
+    }
+}
