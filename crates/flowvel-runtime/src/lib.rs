@@ -242,6 +242,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         })
     }
 
+    /// The loop's clock now.
+    pub fn now_us(&self) -> Micros {
+        self.clock.now_us()
+    }
     pub fn config(&self) -> &RuntimeConfig {
         &self.cfg
     }

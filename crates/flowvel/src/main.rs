@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 mod camera;
 mod cmd_doctor;
 mod cmd_hil;
+mod cmd_run;
 mod cmd_solve;
 mod cmd_track;
 mod config;
@@ -38,6 +39,8 @@ enum Command {
     Hil(cmd_hil::HilArgs),
     /// Measure the largest speed still measured within 10 % per height and camera mode.
     Vmax(cmd_hil::VmaxArgs),
+    /// Fly: the loop with the real camera, sonar and autopilot (needs the libcamera backend).
+    Run(cmd_run::RunArgs),
     /// Check the wiring: autopilot link, sonar, camera, rates and values; ArduPilot parameters.
     Doctor(cmd_doctor::DoctorArgs),
     /// Validate a configuration file, or print the documented default.
@@ -96,6 +99,7 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::Config(a) => config_cmd(a),
+        Command::Run(a) => cmd_run::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

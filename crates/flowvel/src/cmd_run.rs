@@ -1,0 +1,85 @@
+//! `flowvel run --config FILE`: the flight loop on the Pi with the real
+//! parts: the camera (libcamera backend), the sonar on I2C, the autopilot on
+//! its UART. One thread; the camera's frame pacing drives the loop.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::config::Config;
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[arg(long, default_value = "/etc/flowvel/flowvel.toml")]
+    pub config: PathBuf,
+    /// Stop after this many seconds (0 = run until killed).
+    #[arg(long, default_value_t = 0.0)]
+    pub seconds: f64,
+}
+
+#[cfg(all(target_os = "linux", feature = "libcamera"))]
+pub fn run(a: &RunArgs) -> Result<()> {
+    use flowvel_mavlink::Connection;
+    use flowvel_msgs::{Clock, MonotonicClock};
+    use flowvel_runtime::{Frame, FrameSource, Runtime};
+    use flowvel_vision::image::GrayView;
+
+    let cfg = Config::load(&a.config)?;
+    let rt_cfg = cfg.runtime()?;
+    let clock = MonotonicClock::new();
+    // Our clock's zero on CLOCK_MONOTONIC, which the sensor timestamps use.
+    let mono0 = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)?;
+    let mono0_ns = mono0.tv_sec() as i128 * 1_000_000_000 + mono0.tv_nsec() as i128 - clock.now_us() as i128 * 1000;
+    let conn = Connection::open(&cfg.autopilot.connection)?;
+    let sonar = if cfg.sonar.enabled {
+        let bus = linux_embedded_hal::I2cdev::new(&cfg.sonar.bus)
+            .map_err(|e| anyhow::anyhow!("opening {}: {e}", cfg.sonar.bus))?;
+        Some(flowvel_sonar::MaxSonar::new(bus, cfg.sonar.address, clock.now_us()))
+    } else {
+        None
+    };
+    let mut rt = Runtime::new(rt_cfg, clock, conn, sonar)?;
+    struct One<'a>(Option<Frame<'a>>);
+    impl FrameSource for One<'_> {
+        fn take(&mut self) -> Option<Frame<'_>> {
+            self.0.take()
+        }
+        fn dropped(&self) -> u64 {
+            0
+        }
+    }
+    let mode = cfg.mode().unwrap_or(flowvel_hil::scenario::CameraMode::Binned);
+    let req = flowvel_camera::StreamRequest::from_mode(mode.name(), cfg.camera.width, cfg.camera.height, cfg.camera.fps)
+        .with_exposure(cfg.camera.exposure_us, cfg.camera.gain);
+    let mut bad = 0u64;
+    let stats = flowvel_camera::capture(&req, a.seconds, |f| {
+        let t_exp = ((f.sensor_timestamp_ns as i128 - mono0_ns) / 1000).max(0) as u64;
+        match GrayView::new(f.y, f.width as usize, f.height as usize, f.stride as usize) {
+            Ok(view) => {
+                let now = rt.now_us();
+                let mut src = One(Some(Frame { t_exposure_us: t_exp, t_arrival_us: now, view }));
+                rt.step(&mut src);
+            }
+            Err(_) => bad += 1,
+        }
+        true
+    })?;
+    let c = rt.counters;
+    eprintln!(
+        "camera: {stats}; frames {}, fixes {}, overruns {}, dropped by camera {}, bad frames {bad}",
+        c.frames, c.fixes, c.overruns, stats.dropped
+    );
+    Ok(())
+}
+
+#[cfg(not(all(target_os = "linux", feature = "libcamera")))]
+pub fn run(a: &RunArgs) -> Result<()> {
+    // Validate the config anyway, so `run` on a dev machine still says something useful.
+    let cfg = Config::load(&a.config)?;
+    cfg.runtime()?;
+    anyhow::bail!(
+        "camera backend not compiled in: this binary cannot fly. Build with `--features libcamera` on Linux \
+         (scripts/build-pi.sh --sysroot DIR); `flowvel hil` flies the same loop in simulation"
+    )
+}

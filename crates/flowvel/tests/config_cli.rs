@@ -1,0 +1,39 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! `flowvel config check` on the documented default and on a broken file,
+//! and `flowvel run` on a machine without the camera backend.
+
+use std::process::Command;
+
+fn flowvel(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_flowvel")).args(args).output().unwrap()
+}
+
+#[test]
+fn default_config_checks_and_errors_name_their_fields() {
+    let dir = std::env::temp_dir().join(format!("flowvel-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let def = flowvel(&["config", "default"]);
+    assert!(def.status.success());
+    let good = dir.join("good.toml");
+    std::fs::write(&good, &def.stdout).unwrap();
+    let ok = flowvel(&["config", "check", good.to_str().unwrap()]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[camera]\nfps = 90\n[sonar]\naddress = 200\n[autopilot]\noutput = \"gps\"\n").unwrap();
+    let e = flowvel(&["config", "check", bad.to_str().unwrap()]);
+    assert_eq!(e.status.code(), Some(1));
+    let msg = String::from_utf8_lossy(&e.stderr);
+    for f in ["camera.fps", "sonar.address", "autopilot.output", "3 problem"] {
+        assert!(msg.contains(f), "{f} missing: {msg}");
+    }
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "[pipline]\nreject = true\n").unwrap();
+    let e = flowvel(&["config", "check", typo.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("pipline"));
+
+    // Without the camera backend `run` refuses clearly (after validating the config).
+    let r = flowvel(&["run", "--config", good.to_str().unwrap()]);
+    assert_eq!(r.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("camera backend not compiled in"));
+}
