@@ -275,6 +275,8 @@ pub struct PipelineSection {
     /// LK window, px, and pyramid levels above the base.
     pub window: usize,
     pub levels: usize,
+    /// Levels used while the IMU prediction is fresh.
+    pub predicted_levels: usize,
 }
 
 impl Default for PipelineSection {
@@ -289,6 +291,7 @@ impl Default for PipelineSection {
             sonar_cone_deg: 10.0,
             window: 21,
             levels: 3,
+            predicted_levels: 1,
         }
     }
 }

@@ -78,6 +78,11 @@ pub struct RuntimeConfig {
     pub predict: bool,
     /// Forward rejection from the IMU-predicted velocity (else backward, robust).
     pub forward_reject: bool,
+    /// Pyramid levels above the base built and tracked while the prediction
+    /// is fresh (a fix less than 250 ms old); the full `features.lk.max_level`
+    /// otherwise. The prediction leaves sub-pixel residuals, so coarse levels
+    /// only cost time.
+    pub predicted_levels: usize,
     pub imu_stale_us: u64,
     pub sonar_stale_us: u64,
     /// More than this many frame intervals between two frames: start over.
@@ -398,7 +403,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         self.times.record(Stage::Wait, now.saturating_sub(f.t_arrival_us));
 
         let t = Instant::now();
-        if self.fs.load_frame(&f.view).is_err() {
+        let predicted = self.cfg.predict && self.fused.is_some_and(|x| now.saturating_sub(x.t_fix) < 250_000);
+        let levels = if predicted { self.cfg.predicted_levels } else { self.cfg.features.lk.max_level };
+        if self.fs.load_frame_levels(&f.view, levels).is_err() {
             return self.no_fix(NoFix::WrongFrameSize);
         }
         self.times.record(Stage::Pyramid, self.scaled(t));

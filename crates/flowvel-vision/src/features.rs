@@ -143,7 +143,16 @@ impl FeatureSet {
 
     /// Builds the pyramid of a new frame.
     pub fn load_frame(&mut self, frame: &GrayView<'_>) -> Result<(), VisionError> {
-        self.next.build(frame)?;
+        self.load_frame_levels(frame, self.params.lk.max_level)
+    }
+
+    /// Builds the new frame's pyramid only up to `max_level` and tracks with
+    /// at most that many levels into it: for frames whose feature positions
+    /// are predicted well (IMU prediction), where coarse levels add nothing.
+    pub fn load_frame_levels(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
+        let l = max_level.min(self.params.lk.max_level);
+        self.next.build_up_to(frame, l)?;
+        self.tracker.set_max_level(l);
         self.loaded = true;
         Ok(())
     }

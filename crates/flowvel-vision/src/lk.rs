@@ -301,6 +301,11 @@ fn window_stats(
 
 impl Tracker {
     /// A tracker for up to `capacity` points (the forward-backward buffers).
+    /// Coarsest level used from now on (at most the construction's).
+    pub fn set_max_level(&mut self, max_level: usize) {
+        self.params.max_level = max_level;
+    }
+
     pub fn new(params: LkParams, capacity: usize) -> Result<Self, VisionError> {
         if params.window < 3 || params.window % 2 == 0 {
             return Err(VisionError::BadParameter("LK window must be odd and at least 3"));

@@ -116,6 +116,8 @@ impl Level {
 #[derive(Debug, Clone)]
 pub struct Pyramid {
     levels: Vec<Level>,
+    /// Levels built for the current frame (at most `levels.len()`).
+    built: usize,
     tmp: Vec<u16>,
     row: Vec<i16>,
     prefilter: bool,
@@ -141,7 +143,8 @@ impl Pyramid {
             levels.push(Level::new(nw, nh));
             (w, h) = (nw, nh);
         }
-        Ok(Self { levels, tmp: vec![0; height * width], row: vec![0; 2 * width], prefilter: false })
+        let built = levels.len();
+        Ok(Self { levels, built, tmp: vec![0; height * width], row: vec![0; 2 * width], prefilter: false })
     }
 
     /// Smooths level 0 with a 3x3 binomial (1 2 1)^2/16 before anything else
@@ -154,12 +157,18 @@ impl Pyramid {
         self
     }
 
+    /// Levels built for the current frame.
     pub fn levels(&self) -> usize {
+        self.built
+    }
+
+    /// Levels allocated at construction (the most [`Pyramid::build_up_to`] can build).
+    pub fn capacity(&self) -> usize {
         self.levels.len()
     }
 
     pub fn level(&self, i: usize) -> &Level {
-        &self.levels[i.min(self.levels.len() - 1)]
+        &self.levels[i.min(self.built.max(1) - 1)]
     }
 
     pub fn width(&self) -> usize {
@@ -172,6 +181,13 @@ impl Pyramid {
 
     /// Builds every level from `frame` (same size as at construction).
     pub fn build(&mut self, frame: &GrayView<'_>) -> Result<(), VisionError> {
+        self.build_up_to(frame, usize::MAX)
+    }
+
+    /// Builds levels `0..=max_level` only: with a good predicted position the
+    /// tracker needs no coarse levels, and skipping them saves their
+    /// decimation and gradients.
+    pub fn build_up_to(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
         let (w, h) = (self.width(), self.height());
         if frame.width() != w || frame.height() != h {
             return Err(VisionError::SizeMismatch {
@@ -189,14 +205,16 @@ impl Pyramid {
                 l0.row_mut(y).copy_from_slice(frame.row(y));
             }
         }
-        for i in 1..self.levels.len() {
+        let n = self.levels.len().min(max_level.saturating_add(1));
+        for i in 1..n {
             let (lo, hi) = self.levels.split_at_mut(i);
             pyr_down(&lo[i - 1], &mut hi[0], &mut self.tmp);
         }
-        for l in &mut self.levels {
+        for l in &mut self.levels[..n] {
             scharr(l, &mut self.row);
             l.fill_border();
         }
+        self.built = n;
         Ok(())
     }
 }
@@ -373,5 +391,13 @@ mod tests {
         assert!(p.build(&img.view()).is_err());
         assert!(Pyramid::new(4, 4, 1).is_err());
         assert_eq!(Pyramid::new(20, 20, 5).unwrap().levels(), 2);
+        // Building fewer levels: only those count, coarser requests clamp to them.
+        let img = crate::image::GrayImage::from_fn(64, 48, |x, y| ((x * 7 + y * 3) % 251) as u8);
+        let mut p = Pyramid::new(64, 48, 3).unwrap();
+        p.build_up_to(&img.view(), 1).unwrap();
+        assert_eq!((p.levels(), p.capacity()), (2, 3));
+        assert_eq!(p.level(3).width, 32);
+        p.build(&img.view()).unwrap();
+        assert_eq!(p.levels(), 3);
     }
 }

@@ -138,6 +138,8 @@ pub struct PipelineCfg {
     pub predict: bool,
     pub window: usize,
     pub levels: usize,
+    /// Levels used while the IMU prediction is fresh.
+    pub predicted_levels: usize,
     /// Share of the frame interval after which top-up detection waits for a later frame.
     pub detect_fraction: f64,
     pub imu_stale_ms: f64,
@@ -155,6 +157,7 @@ impl Default for PipelineCfg {
             predict: true,
             window: 21,
             levels: 3,
+            predicted_levels: 1,
             detect_fraction: 0.6,
             imu_stale_ms: 100.0,
             sonar_stale_ms: 400.0,
@@ -320,6 +323,7 @@ impl Config {
             exposure_offset_us: u64::from(c.exposure_us) / 2,
             predict: q.predict,
             forward_reject: q.forward_reject,
+            predicted_levels: q.predicted_levels.min(q.levels),
             imu_stale_us: (q.imu_stale_ms * 1000.0) as u64,
             sonar_stale_us: (q.sonar_stale_ms * 1000.0) as u64,
             max_gap_frames: 6,

@@ -1,0 +1,60 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! The whole pipeline per frame (640x480, 100 features) inside the HIL
+//! square flight: only the time spent in `Runtime::step` calls that
+//! processed a frame is counted (link poll, sonar, pyramid, track, solve,
+//! top-up, publish). Reference in the same run: building one 640x480
+//! pyramid alone, so the ratio survives a noisy machine.
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use flowvel_hil::{Hil, HilOptions, Scenario};
+use flowvel_msgs::Clock;
+
+fn pipeline(c: &mut Criterion) {
+    let s = Scenario::load("square").unwrap();
+    let mut hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
+    // Warm up into the first edge (2 m/s).
+    while hil.clock.now_us() < 3_000_000 {
+        let now = hil.clock.now_us();
+        hil.autopilot.run_until(now);
+        hil.camera.run_until(now);
+        hil.runtime.step(&mut hil.camera);
+        hil.autopilot.read_incoming(now);
+        hil.clock.advance(1000);
+    }
+    let mut g = c.benchmark_group("pipeline");
+    g.sample_size(20).measurement_time(Duration::from_secs(10));
+    g.bench_function("frame_640x480_100_features", |b| {
+        b.iter_custom(|iters| {
+            let mut spent = Duration::ZERO;
+            let mut done = 0;
+            while done < iters {
+                if hil.clock.now_us() > 30_000_000 {
+                    // Start the flight over rather than run out of plan.
+                    hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
+                }
+                let now = hil.clock.now_us();
+                hil.autopilot.run_until(now);
+                hil.camera.run_until(now);
+                let t = Instant::now();
+                let out = hil.runtime.step(&mut hil.camera);
+                let dt = t.elapsed();
+                if out.is_some() {
+                    spent += dt;
+                    done += 1;
+                }
+                hil.autopilot.read_incoming(now);
+                hil.clock.advance(1000);
+            }
+            spent
+        })
+    });
+    let img = hil.camera.image().clone();
+    let mut p = flowvel_vision::pyramid::Pyramid::new(640, 480, 3).unwrap();
+    g.bench_function("reference_pyramid_640x480", |b| b.iter(|| p.build(&img.view()).unwrap()));
+    g.finish();
+}
+
+criterion_group!(benches, pipeline);
+criterion_main!(benches);
