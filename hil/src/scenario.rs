@@ -277,6 +277,8 @@ pub struct PipelineSection {
     pub levels: usize,
     /// Levels used while the IMU prediction is fresh.
     pub predicted_levels: usize,
+    /// Top up once fewer than this share of max_features are left.
+    pub topup_below: f64,
 }
 
 impl Default for PipelineSection {
@@ -292,6 +294,7 @@ impl Default for PipelineSection {
             window: 21,
             levels: 3,
             predicted_levels: 1,
+            topup_below: 0.9,
         }
     }
 }

@@ -63,6 +63,10 @@ pub struct RuntimeConfig {
     /// Top-up detection runs only while the frame has used less than this
     /// share of its budget; otherwise it is deferred to a later frame.
     pub detect_fraction: f64,
+    /// Top up only once the feature count fell below this share of
+    /// `features.max_features` (hysteresis: a few lost features do not cost a
+    /// detection every frame; 1.0 tops up whenever one is missing).
+    pub topup_below: f64,
     /// Compute time is multiplied by this in the budget and timing (1 on
     /// the target; >1 in the HIL to stand in for a slower CPU).
     pub cpu_scale: f64,
@@ -212,6 +216,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         }
         if !(cfg.cpu_scale.is_finite() && cfg.cpu_scale > 0.0) {
             return Err(StartError::Config("cpu_scale must be positive"));
+        }
+        if !(0.0..=1.0).contains(&cfg.topup_below) {
+            return Err(StartError::Config("topup_below must be within 0..1"));
         }
         if !(0.0..=1.0).contains(&cfg.detect_fraction) {
             return Err(StartError::Config("detect_fraction must be within 0..1"));
@@ -428,7 +435,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         // Top up only within budget; tracking never waits for detection.
         let t = Instant::now();
         let budget = self.cfg.frame_interval_us as f64 * self.cfg.detect_fraction;
-        if (self.on_clock(start) as f64) < budget {
+        let want = (self.fs.features().len() as f64) < self.cfg.topup_below * self.cfg.features.max_features as f64;
+        if !want {
+            // Enough features: nothing to detect this frame.
+        } else if (self.on_clock(start) as f64) < budget {
             if let Ok(n) = self.fs.top_up(self.cfg.features.max_features) {
                 self.counters.features_added += n as u64;
             }

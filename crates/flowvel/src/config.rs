@@ -140,6 +140,8 @@ pub struct PipelineCfg {
     pub levels: usize,
     /// Levels used while the IMU prediction is fresh.
     pub predicted_levels: usize,
+    /// Top up once fewer than this share of max_features are left.
+    pub topup_below: f64,
     /// Share of the frame interval after which top-up detection waits for a later frame.
     pub detect_fraction: f64,
     pub imu_stale_ms: f64,
@@ -158,6 +160,7 @@ impl Default for PipelineCfg {
             window: 21,
             levels: 3,
             predicted_levels: 1,
+            topup_below: 0.9,
             detect_fraction: 0.6,
             imu_stale_ms: 100.0,
             sonar_stale_ms: 400.0,
@@ -250,6 +253,9 @@ impl Config {
         if q.levels > 5 {
             p.push(format!("pipeline.levels = {}: 0..5", q.levels));
         }
+        if !(0.0..=1.0).contains(&q.topup_below) {
+            p.push(format!("pipeline.topup_below = {}: 0..1", q.topup_below));
+        }
         if !(0.0..=1.0).contains(&q.detect_fraction) {
             p.push(format!("pipeline.detect_fraction = {}: 0..1", q.detect_fraction));
         }
@@ -313,11 +319,12 @@ impl Config {
                 lk: LkParams { window: q.window, max_level: q.levels, ..LkParams::default() },
                 ..FeatureSetParams::default()
             },
-            reject: q.reject.then(|| RejectConfig { solve, ..RejectConfig::default() }),
+            reject: q.reject.then(|| RejectConfig { solve, hypotheses: 32, ..RejectConfig::default() }),
             solve,
             output: OutputMode::parse(&self.autopilot.output).unwrap_or(OutputMode::VisionSpeed),
             frame_interval_us: (1e6 / c.fps).round() as u64,
             detect_fraction: q.detect_fraction,
+            topup_below: q.topup_below,
             cpu_scale: 1.0,
             compute_takes_time: true,
             exposure_offset_us: u64::from(c.exposure_us) / 2,
