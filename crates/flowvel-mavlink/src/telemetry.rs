@@ -59,6 +59,20 @@ fn scaled_imu(t_us: u64, acc: [i16; 3], gyro: [i16; 3], source: ImuSource) -> Im
     }
 }
 
+/// SCALED_IMU2/3: milli-g and mrad/s stamped in boot milliseconds.
+fn scaled_boot_ms(
+    boot_ms: u32,
+    acc: [i16; 3],
+    gyro: [i16; 3],
+    source: ImuSource,
+    now_us: u64,
+    ts: &mut TimeSync,
+) -> Telemetry {
+    let tb = u64::from(boot_ms) * 1000;
+    ts.on_stamped(tb, now_us);
+    Telemetry::Imu(scaled_imu(ts.to_local(tb, now_us), acc, gyro, source))
+}
+
 fn finite(v: &[f64]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
@@ -111,28 +125,22 @@ pub fn convert(msg: &MavMessage, system_id: u8, component_id: u8, now_us: u64, t
                 ImuSource::RawImu,
             )))
         }
-        MavMessage::SCALED_IMU2(m) => {
-            let tb = u64::from(m.time_boot_ms) * 1000;
-            ts.on_stamped(tb, now_us);
-            let t = ts.to_local(tb, now_us);
-            Some(Telemetry::Imu(scaled_imu(
-                t,
-                [m.xacc, m.yacc, m.zacc],
-                [m.xgyro, m.ygyro, m.zgyro],
-                ImuSource::ScaledImu2,
-            )))
-        }
-        MavMessage::SCALED_IMU3(m) => {
-            let tb = u64::from(m.time_boot_ms) * 1000;
-            ts.on_stamped(tb, now_us);
-            let t = ts.to_local(tb, now_us);
-            Some(Telemetry::Imu(scaled_imu(
-                t,
-                [m.xacc, m.yacc, m.zacc],
-                [m.xgyro, m.ygyro, m.zgyro],
-                ImuSource::ScaledImu3,
-            )))
-        }
+        MavMessage::SCALED_IMU2(m) => Some(scaled_boot_ms(
+            m.time_boot_ms,
+            [m.xacc, m.yacc, m.zacc],
+            [m.xgyro, m.ygyro, m.zgyro],
+            ImuSource::ScaledImu2,
+            now_us,
+            ts,
+        )),
+        MavMessage::SCALED_IMU3(m) => Some(scaled_boot_ms(
+            m.time_boot_ms,
+            [m.xacc, m.yacc, m.zacc],
+            [m.xgyro, m.ygyro, m.zgyro],
+            ImuSource::ScaledImu3,
+            now_us,
+            ts,
+        )),
         MavMessage::HIGHRES_IMU(m) => {
             ts.on_stamped(m.time_usec, now_us);
             let acc = [m.xacc, m.yacc, m.zacc].map(f64::from);

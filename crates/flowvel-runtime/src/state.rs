@@ -48,6 +48,21 @@ impl Default for InertialHistory {
     }
 }
 
+/// Neighbours `(lo, hi)` with `t(lo) <= t < t(hi)` among `n` sorted nodes
+/// (the caller has checked `t(0) <= t < t(n - 1)`).
+fn bracket(n: usize, t: Micros, t_at: impl Fn(usize) -> Micros) -> (usize, usize) {
+    let (mut lo, mut hi) = (0usize, n - 1);
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        if t_at(mid) <= t {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (lo, hi)
+}
+
 fn interp(a: &Vector3<f64>, b: &Vector3<f64>, s: f64) -> Vector3<f64> {
     a + (b - a) * s
 }
@@ -108,19 +123,10 @@ impl InertialHistory {
         if t >= last.t {
             return (t - last.t <= 100_000).then_some(last.q);
         }
-        // Binary search for the first node after t.
-        let (mut lo, mut hi) = (0usize, n - 1);
         if t < self.att_at(0).t {
             return None;
         }
-        while hi - lo > 1 {
-            let mid = (lo + hi) / 2;
-            if self.att_at(mid).t <= t {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
+        let (lo, hi) = bracket(n, t, |k| self.att_at(k).t);
         let (a, b) = (self.att_at(lo), self.att_at(hi));
         let s = (t - a.t) as f64 / (b.t - a.t).max(1) as f64;
         Some(a.q.slerp(&b.q, s))
@@ -170,15 +176,7 @@ impl InertialHistory {
             let dt = (t - last.t) as f64 * 1e-6;
             return (dt <= 0.05).then(|| (last.v_int + self.last_accel_ned * dt, last.theta + last.gyro * dt));
         }
-        let (mut lo, mut hi) = (0usize, n - 1);
-        while hi - lo > 1 {
-            let mid = (lo + hi) / 2;
-            if self.imu_at(mid).t <= t {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
+        let (lo, hi) = bracket(n, t, |k| self.imu_at(k).t);
         let (a, b) = (self.imu_at(lo), self.imu_at(hi));
         let s = (t - a.t) as f64 / (b.t - a.t).max(1) as f64;
         Some((interp(&a.v_int, &b.v_int, s), interp(&a.theta, &b.theta, s)))

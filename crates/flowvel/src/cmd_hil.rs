@@ -340,6 +340,8 @@ struct VmaxPoint {
     /// The image-crossing bound [4.10]: fps x image width at distance d.
     crossing_bound_m_s: f64,
     ramp_top_m_s: f64,
+    /// True when the estimate held up to the top of the ramp: v_max is then a lower bound.
+    at_ramp_top: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -400,14 +402,17 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
             let log = fly(&s, &HilOptions { cpu_scale: Some(a.cpu_scale), ..HilOptions::default() }, a.quiet)?;
             let sum = log.summary();
             let v = sum.v_max_m_s;
+            let capped = v >= 0.98 * top;
+            let ge = if capped { ">= " } else { "" };
             println!(
-                "height {h:.1} m, {:<7} {:>5.0} fps (f {:.0} px): v_max {:.2} m/s = {:.1} d   (image-crossing bound {:.1} m/s)",
+                "height {h:.1} m, {:<7} {:>5.0} fps (f {:.0} px): v_max {ge}{:.2} m/s = {ge}{:.1} d   (image-crossing bound {:.1} m/s{})",
                 mode.name(),
                 s.camera.fps,
                 f,
                 v,
                 v / h,
-                bound
+                bound,
+                if capped { ", held to the top of the ramp" } else { "" }
             );
             points.push(VmaxPoint {
                 height_m: h,
@@ -418,6 +423,7 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
                 focal_px: f,
                 crossing_bound_m_s: bound,
                 ramp_top_m_s: top,
+                at_ramp_top: capped,
             });
         }
     }
