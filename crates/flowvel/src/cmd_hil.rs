@@ -362,6 +362,9 @@ pub fn ramp_scenario(h: f64, mode: CameraMode, top: f64) -> Result<Scenario> {
         CameraMode::Cropped => 200.0,
     };
     s.trajectory.start = [0.0, 0.0, h];
+    // Texture no coarser than the ground sampling distance of the mode at
+    // this height: a magnified texture is blur, not the method's limit.
+    s.texture.metres_per_pixel = (h / mode.focal_px(s.camera.width)).min(0.004);
     s.trajectory.accel = 2.0;
     s.trajectory.initial_hold_s = 1.0;
     s.trajectory.final_hold_s = 0.2;
