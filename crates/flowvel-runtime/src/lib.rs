@@ -405,6 +405,8 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     fn process_frame(&mut self, f: &Frame<'_>, start: Instant) -> FrameOutcome {
         self.counters.frames += 1;
+        // Stages that do not run this frame (detection, solve) show 0, not the last value.
+        self.times.last_us = [0; 7];
         let now = self.clock.now_us();
         self.last_frame_us = Some(f.t_exposure_us + self.cfg.exposure_offset_us);
         self.times.record(Stage::Wait, now.saturating_sub(f.t_arrival_us));
