@@ -283,8 +283,7 @@ impl SimAutopilot {
             if n == 0 {
                 break;
             }
-            let chunk = self.rx;
-            self.parser.push(&chunk[..n]);
+            self.parser.push(&self.rx[..n]);
             while let Some((_, m)) = self.parser.next_message() {
                 self.handle(m, now);
             }

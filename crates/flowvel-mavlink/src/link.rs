@@ -2,7 +2,7 @@
 //! announce ourselves, request and watch message rates, send the estimate.
 
 use flowvel_msgs::{Estimate, Micros, RangeSample};
-use mavlink::dialects::ardupilotmega::{MavMessage, MavResult, COMMAND_ACK_DATA, TIMESYNC_DATA};
+use mavlink::dialects::ardupilotmega::{MavMessage, MavResult, TIMESYNC_DATA};
 
 use crate::outputs::{self, OutputError, OutputMode};
 use crate::parser::{Encoder, Parser, ParserStats};
@@ -221,8 +221,7 @@ impl<T: Transport> AutopilotLink<T> {
                 break;
             }
             budget -= n;
-            let chunk = self.rx;
-            self.parser.push(&chunk[..n]);
+            self.parser.push(&self.rx[..n]);
             while let Some((h, msg)) = self.parser.next_message() {
                 decoded += 1;
                 self.handle(h.system_id as u8, h.component_id, &msg, now_us, &mut sink);
@@ -245,7 +244,7 @@ impl<T: Transport> AutopilotLink<T> {
             return;
         }
         match convert(msg, sys, comp, now_us, &mut self.ts) {
-            Some(Telemetry::Heartbeat { system_id, component_id, armed, .. }) => {
+            Some(hb @ Telemetry::Heartbeat { system_id, component_id, armed, .. }) => {
                 self.stats.autopilot_heartbeats += 1;
                 self.stats.last_heartbeat_us = Some(now_us);
                 self.stats.armed = armed;
@@ -257,7 +256,7 @@ impl<T: Transport> AutopilotLink<T> {
                     // Request the streams now that we know whom to ask.
                     self.requested_once = false;
                 }
-                sink(Telemetry::Heartbeat { system_id, component_id, armed, mav_type: 0 });
+                sink(hb);
             }
             Some(Telemetry::CommandAck { command, result }) => {
                 if result == MavResult::MAV_RESULT_ACCEPTED as u32 {
@@ -355,16 +354,6 @@ impl<T: Transport> AutopilotLink<T> {
                 Err(e)
             }
         }
-    }
-
-    /// Answers a command as refused (we accept none); kept for completeness.
-    pub fn refuse(&mut self, command: mavlink::dialects::ardupilotmega::MavCmd) {
-        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-            command,
-            result: MavResult::MAV_RESULT_UNSUPPORTED,
-            ..Default::default()
-        });
-        self.send(&ack);
     }
 }
 

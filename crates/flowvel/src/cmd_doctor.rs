@@ -210,7 +210,6 @@ fn check_camera(cfg: &Config, seconds: f64) -> CameraOut {
     match crate::camera::probe(cfg, seconds.min(3.0)) {
         Ok(summary) => {
             out.ok = true;
-            out.error = None;
             out.mode = summary;
         }
         Err(e) => out.error = Some(format!("{e:#}")),
