@@ -119,7 +119,6 @@ pub struct Pyramid {
     /// Levels built for the current frame (at most `levels.len()`).
     built: usize,
     tmp: Vec<u16>,
-    row: Vec<i16>,
     prefilter: bool,
 }
 
@@ -144,7 +143,7 @@ impl Pyramid {
             (w, h) = (nw, nh);
         }
         let built = levels.len();
-        Ok(Self { levels, built, tmp: vec![0; height * width], row: vec![0; 2 * width], prefilter: false })
+        Ok(Self { levels, built, tmp: vec![0; (height * width).max(width + 2 * PAD)], prefilter: false })
     }
 
     /// Smooths level 0 with a 3x3 binomial (1 2 1)^2/16 before anything else
@@ -206,13 +205,16 @@ impl Pyramid {
             }
         }
         let n = self.levels.len().min(max_level.saturating_add(1));
+        // Each level's mirrored border is filled before anything reads it:
+        // the decimation and the gradients then read the padding directly
+        // and run one branch-free loop over every row.
+        self.levels[0].fill_border();
+        scharr(&mut self.levels[0]);
         for i in 1..n {
             let (lo, hi) = self.levels.split_at_mut(i);
             pyr_down(&lo[i - 1], &mut hi[0], &mut self.tmp);
-        }
-        for l in &mut self.levels[..n] {
-            scharr(l, &mut self.row);
-            l.fill_border();
+            hi[0].fill_border();
+            scharr(&mut hi[0]);
         }
         self.built = n;
         Ok(())
@@ -255,89 +257,58 @@ fn reflect(i: isize, n: usize) -> usize {
     r.clamp(0, n - 1) as usize
 }
 
-/// 5-tap Gaussian downsample by 2 (OpenCV pyrDown).
+/// 5-tap Gaussian downsample by 2 (OpenCV pyrDown), reading the source's
+/// mirrored border (filled beforehand) so no pixel needs an edge case.
+/// Vertical pass first, on contiguous rows; the horizontal pass then reads
+/// the row sums in (even, odd) pairs, which the compiler vectorises with
+/// shuffles instead of the scalar gather a `2x - 2` index becomes.
 fn pyr_down(src: &Level, dst: &mut Level, tmp: &mut [u16]) {
-    let (sw, sh) = (src.width, src.height);
-    let (dw, dh) = (dst.width, dst.height);
-    // Horizontal pass on every source row into tmp (sh x dw), sums up to 16*255.
-    for y in 0..sh {
-        let s = src.row(y);
-        let t = &mut tmp[y * dw..(y + 1) * dw];
-        // Interior: 2x-2 >= 0 and 2x+2 < sw.
-        let first = 1usize.min(dw);
-        let last = if sw >= 3 { ((sw - 3) / 2 + 1).min(dw) } else { first };
-        for (x, tv) in t.iter_mut().enumerate().take(first) {
-            *tv = hsum_edge(s, x);
+    let (p, o) = (src.pitch, src.origin());
+    let dw = dst.width;
+    // Row sums for columns -2 ..= 2 dw + 1 (at most sw + 1: inside the border).
+    let n = 2 * dw + 4;
+    let t = &mut tmp[..n];
+    for y in 0..dst.height {
+        let r = |k: isize| {
+            let start = (o as isize + (2 * y as isize + k) * p as isize - 2) as usize;
+            &src.img[start..start + n]
+        };
+        let (a, b, c, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
+        for (j, tv) in t.iter_mut().enumerate() {
+            let (va, vb, vc, vd, ve) =
+                (u16::from(a[j]), u16::from(b[j]), u16::from(c[j]), u16::from(d[j]), u16::from(e[j]));
+            *tv = va + ve + 4 * (vb + vd) + 6 * vc;
         }
-        for x in first..last.max(first) {
-            let c = 2 * x;
-            t[x] = u16::from(s[c - 2])
-                + 4 * u16::from(s[c - 1])
-                + 6 * u16::from(s[c])
-                + 4 * u16::from(s[c + 1])
-                + u16::from(s[c + 2]);
-        }
-        for (x, tv) in t.iter_mut().enumerate().skip(last.max(first)) {
-            *tv = hsum_edge(s, x);
-        }
-    }
-    // Vertical pass.
-    for y in 0..dh {
-        let c = 2 * y as isize;
-        let r = [reflect(c - 2, sh), reflect(c - 1, sh), reflect(c, sh), reflect(c + 1, sh), reflect(c + 2, sh)];
-        let (a, b, m, d, e) = (
-            &tmp[r[0] * dw..(r[0] + 1) * dw],
-            &tmp[r[1] * dw..(r[1] + 1) * dw],
-            &tmp[r[2] * dw..(r[2] + 1) * dw],
-            &tmp[r[3] * dw..(r[3] + 1) * dw],
-            &tmp[r[4] * dw..(r[4] + 1) * dw],
-        );
         let out = dst.row_mut(y);
-        for (i, o) in out.iter_mut().enumerate() {
-            let s = u32::from(a[i]) + 4 * u32::from(b[i]) + 6 * u32::from(m[i]) + 4 * u32::from(d[i]) + u32::from(e[i]);
-            *o = ((s + 128) >> 8) as u8;
+        let (p0, p1, p2) = (t.chunks_exact(2), t[2..].chunks_exact(2), t[4..].chunks_exact(2));
+        for (ov, ((q0, q1), q2)) in out.iter_mut().zip(p0.zip(p1).zip(p2)) {
+            let s =
+                u32::from(q0[0]) + u32::from(q2[0]) + 4 * (u32::from(q0[1]) + u32::from(q1[1])) + 6 * u32::from(q1[0]);
+            *ov = ((s + 128) >> 8) as u8;
         }
     }
 }
 
-#[inline]
-fn hsum_edge(s: &[u8], x: usize) -> u16 {
-    let n = s.len();
-    let c = 2 * x as isize;
-    u16::from(s[reflect(c - 2, n)])
-        + 4 * u16::from(s[reflect(c - 1, n)])
-        + 6 * u16::from(s[reflect(c, n)])
-        + 4 * u16::from(s[reflect(c + 1, n)])
-        + u16::from(s[reflect(c + 2, n)])
-}
-
-/// Scharr gradients with reflect-101 borders (as OpenCV's LK derivatives),
-/// separably and branch-free in the interior: gx is the central difference
+/// Scharr gradients (x, y) with reflect-101 borders, as OpenCV's LK
+/// derivatives: one loop over each row reading the mirrored border (filled
+/// beforehand) left, right, above and below. gx is the central difference
 /// of the vertical (3 10 3) smoothing, gy the (3 10 3) horizontal smoothing
 /// of the difference of the rows below and above.
-fn scharr(l: &mut Level, row: &mut [i16]) {
-    let (w, h, p, o) = (l.width, l.height, l.pitch, l.origin());
-    let (v, d) = row.split_at_mut(w.min(row.len() / 2));
-    for y in 0..h {
-        let up = &l.img[o + reflect(y as isize - 1, h) * p..][..w];
-        let mid = &l.img[o + y * p..][..w];
-        let dn = &l.img[o + reflect(y as isize + 1, h) * p..][..w];
-        for ((((vv, dd), &a), &b), &c) in v.iter_mut().zip(d.iter_mut()).zip(up).zip(mid).zip(dn) {
-            *vv = 3 * i16::from(a) + 10 * i16::from(b) + 3 * i16::from(c);
-            *dd = i16::from(c) - i16::from(a);
-        }
-        let gx = &mut l.gx[o + y * p..][..w];
-        let gy = &mut l.gy[o + y * p..][..w];
-        // Mirrored ends: the neighbour on both sides is the same pixel.
-        gx[0] = 0;
-        gx[w - 1] = 0;
-        gy[0] = 10 * d[0] + 6 * d[1];
-        gy[w - 1] = 10 * d[w - 1] + 6 * d[w - 2];
-        for (g, (a, c)) in gx[1..w - 1].iter_mut().zip(v[..w - 2].iter().zip(&v[2..w])) {
-            *g = c - a;
-        }
-        for (g, ((a, b), c)) in gy[1..w - 1].iter_mut().zip(d[..w - 2].iter().zip(&d[1..w - 1]).zip(&d[2..w])) {
-            *g = 3 * a + 10 * b + 3 * c;
+fn scharr(l: &mut Level) {
+    let (w, p, o) = (l.width, l.pitch, l.origin());
+    for y in 0..l.height {
+        let c = o + y * p;
+        // Columns -1 ..= w.
+        let up = &l.img[c - p - 1..][..w + 2];
+        let mid = &l.img[c - 1..][..w + 2];
+        let dn = &l.img[c + p - 1..][..w + 2];
+        let gx = &mut l.gx[c..][..w];
+        let gy = &mut l.gy[c..][..w];
+        for (x, (gxv, gyv)) in gx.iter_mut().zip(gy.iter_mut()).enumerate() {
+            let v = |k: usize| 3 * i16::from(up[k]) + 10 * i16::from(mid[k]) + 3 * i16::from(dn[k]);
+            let d = |k: usize| i16::from(dn[k]) - i16::from(up[k]);
+            *gxv = v(x + 2) - v(x);
+            *gyv = 3 * (d(x) + d(x + 2)) + 10 * d(x + 1);
         }
     }
 }
