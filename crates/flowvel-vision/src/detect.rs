@@ -208,6 +208,9 @@ impl Detector {
         max_new: usize,
         out: &mut Vec<[f32; 2]>,
     ) -> Result<usize, VisionError> {
+        if !l.has_gradients() {
+            return Err(VisionError::BadParameter("level without gradients: call Pyramid::ensure_gradients first"));
+        }
         if l.width != self.width || l.height != self.height {
             return Err(VisionError::SizeMismatch {
                 width: l.width,

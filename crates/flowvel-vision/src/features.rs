@@ -151,7 +151,7 @@ impl FeatureSet {
     /// are predicted well (IMU prediction), where coarse levels add nothing.
     pub fn load_frame_levels(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
         let l = max_level.min(self.params.lk.max_level);
-        self.next.build_up_to(frame, l)?;
+        self.next.build_images(frame, l)?;
         self.tracker.set_max_level(l);
         self.loaded = true;
         Ok(())
@@ -228,6 +228,7 @@ impl FeatureSet {
         if room == 0 {
             return Ok(0);
         }
+        self.next.ensure_gradients(0);
         let cells = self.cell_count.len();
         let share = self.params.max_features.div_ceil(cells);
         self.cell_count.fill(0);

@@ -88,6 +88,11 @@ pub struct Tracker {
     ti: Vec<f32>,
     tx: Vec<f32>,
     ty: Vec<f32>,
+    /// Interpolated image around the window (interior template path).
+    patch: Vec<f32>,
+    /// Whole-pixel gradients around the window (border template path).
+    gxi: Vec<f32>,
+    gyi: Vec<f32>,
     back: Vec<[f32; 2]>,
     back_status: Vec<LkStatus>,
     back_err: Vec<f32>,
@@ -101,8 +106,6 @@ fn weights(fx: f32, fy: f32) -> [f32; 4] {
 
 /// Lanes the window rows are padded to (zero gradient in the padding).
 const LANES: usize = 8;
-/// Widest padded row the vectorised step handles (windows up to 63 px).
-const MAX_STRIDE: usize = 64;
 
 /// One plane of a padded pyramid level.
 #[derive(Clone, Copy)]
@@ -154,67 +157,317 @@ fn img_at(p: &Plane<'_, u8>, x: isize, y: isize) -> f32 {
     f32::from(p.data[p.origin + clamp_idx(y, p.h) * p.pitch + clamp_idx(x, p.w)])
 }
 
-/// Gradients outside the frame are zero (OpenCV pads derivatives with 0),
-/// so pixels beyond the border add nothing to G and b.
-#[inline]
-fn grad_at(p: &Plane<'_, i16>, x: isize, y: isize) -> f32 {
-    if x < 0 || y < 0 || x >= p.w as isize || y >= p.h as isize {
-        0.0
-    } else {
-        f32::from(p.data[p.origin + y as usize * p.pitch + x as usize])
-    }
-}
-
 /// Bilinear sample at the pixel grid point (x, y) with weights `w`, each
-/// tap read through `at` (mirrored image or zero gradient): the border path.
+/// tap read through `at`: the border path.
 #[inline]
 fn bilerp<T>(p: &Plane<'_, T>, x: isize, y: isize, w: [f32; 4], at: fn(&Plane<'_, T>, isize, isize) -> f32) -> f32 {
     w[0] * at(p, x, y) + w[1] * at(p, x + 1, y) + w[2] * at(p, x, y + 1) + w[3] * at(p, x + 1, y + 1)
 }
 
-/// Samples the `win x win` window with top-left pixel (x0, y0) and bilinear
-/// weights `w` into `out` (rows `stride` apart, padding left zero), scaled.
+/// Runs `$f::<S>(args)` with the padded row length `S` as a constant, so
+/// the per-row arrays live in registers and the loops unroll; `None` for a
+/// stride no kernel is built for (the caller takes the general path).
+macro_rules! with_stride {
+    ($stride:expr, $f:ident $(::<$t:ty>)? ($($arg:expr),* $(,)?)) => {
+        match $stride {
+            8 => Some($f::<$($t,)? 8>($($arg),*)),
+            16 => Some($f::<$($t,)? 16>($($arg),*)),
+            24 => Some($f::<$($t,)? 24>($($arg),*)),
+            32 => Some($f::<$($t,)? 32>($($arg),*)),
+            40 => Some($f::<$($t,)? 40>($($arg),*)),
+            48 => Some($f::<$($t,)? 48>($($arg),*)),
+            56 => Some($f::<$($t,)? 56>($($arg),*)),
+            64 => Some($f::<$($t,)? 64>($($arg),*)),
+            _ => None,
+        }
+    };
+}
+
+/// Horizontal half of the separable bilinear sample,
+/// `out[k] = wx0 row[k] + wx1 row[k + 1]`: each source row is converted and
+/// blended once and then serves as the lower row of one output row and the
+/// upper row of the next.
+#[inline(always)]
+fn hlerp<T: Copy + Into<f32>, const S: usize>(row: &[T], wx: [f32; 2], out: &mut [f32; S]) {
+    let row = &row[..S + 1];
+    for k in 0..S {
+        out[k] = wx[0] * row[k].into() + wx[1] * row[k + 1].into();
+    }
+}
+
+/// Where a `S + 1` by `rows + 1` block at (x0, y0) lies wholly in the
+/// padded buffer: the index of its top-left pixel (fast path), else `None`.
+#[inline]
+fn block_base<T: Copy>(p: &Plane<'_, T>, x0: isize, y0: isize, cols: usize, rows: usize) -> Option<usize> {
+    p.fast(x0, y0, cols + 1, rows + 1)
+}
+
+/// Fast path of [`sample`]: `rows` rows of `S` samples (columns from `win`
+/// on are set to zero by the caller).
+#[inline(always)]
+fn sample_rows<T: Copy + Into<f32>, const S: usize>(
+    data: &[T],
+    base: usize,
+    pitch: usize,
+    wx: [f32; 2],
+    wy: [f32; 2],
+    rows: usize,
+    out: &mut [f32],
+) {
+    let mut top = [0f32; S];
+    hlerp(&data[base..], wx, &mut top);
+    for (r, o) in out.chunks_exact_mut(S).take(rows).enumerate() {
+        let mut bot = [0f32; S];
+        hlerp(&data[base + (r + 1) * pitch..], wx, &mut bot);
+        for k in 0..S {
+            o[k] = wy[0] * top[k] + wy[1] * bot[k];
+        }
+        top = bot;
+    }
+}
+
+/// Fast path of [`sample`] for a whole-pixel position: a plain conversion.
+#[inline(always)]
+fn copy_rows<T: Copy + Into<f32>, const S: usize>(
+    data: &[T],
+    base: usize,
+    pitch: usize,
+    scale: f32,
+    rows: usize,
+    out: &mut [f32],
+) {
+    for (r, o) in out.chunks_exact_mut(S).take(rows).enumerate() {
+        let src = &data[base + r * pitch..][..S];
+        for k in 0..S {
+            o[k] = scale * src[k].into();
+        }
+    }
+}
+
+/// Samples the `win x win` window with top-left pixel (x0, y0) and
+/// sub-pixel offset (fx, fy) into `out` (rows `stride` apart, the padding
+/// columns zero), scaled.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn sample<T: Copy + Into<f32>>(
     p: &Plane<'_, T>,
     x0: isize,
     y0: isize,
-    w: [f32; 4],
+    f: [f32; 2],
     win: usize,
     stride: usize,
     scale: f32,
     out: &mut [f32],
     border: fn(&Plane<'_, T>, isize, isize) -> f32,
 ) {
-    let w = [w[0] * scale, w[1] * scale, w[2] * scale, w[3] * scale];
-    if let Some(base) = p.fast(x0, y0, win + 1, win + 1) {
-        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            let r0 = &p.data[base + r * p.pitch..][..win + 1];
-            let r1 = &p.data[base + (r + 1) * p.pitch..][..win + 1];
-            for (j, v) in o.iter_mut().enumerate() {
-                *v = w[0] * r0[j].into() + w[1] * r0[j + 1].into() + w[2] * r1[j].into() + w[3] * r1[j + 1].into();
-            }
-        }
+    let out = &mut out[..win * stride];
+    let done = if f == [0.0, 0.0] {
+        block_base(p, x0, y0, stride, win)
+            .and_then(|base| with_stride!(stride, copy_rows::<T>(p.data, base, p.pitch, scale, win, out)))
     } else {
-        for (r, o) in out.chunks_exact_mut(stride).map(|o| &mut o[..win]).enumerate() {
-            for (j, v) in o.iter_mut().enumerate() {
-                *v = bilerp(p, x0 + j as isize, y0 + r as isize, w, border);
+        let (wx, wy) = ([(1.0 - f[0]) * scale, f[0] * scale], [1.0 - f[1], f[1]]);
+        block_base(p, x0, y0, stride, win)
+            .and_then(|base| with_stride!(stride, sample_rows::<T>(p.data, base, p.pitch, wx, wy, win, out)))
+    };
+    if done.is_some() {
+        for o in out.chunks_exact_mut(stride) {
+            o[win..].fill(0.0);
+        }
+        return;
+    }
+    let w = weights(f[0], f[1]);
+    let w = [w[0] * scale, w[1] * scale, w[2] * scale, w[3] * scale];
+    for (r, o) in out.chunks_exact_mut(stride).enumerate() {
+        for (j, v) in o.iter_mut().enumerate() {
+            *v = if j < win { bilerp(p, x0 + j as isize, y0 + r as isize, w, border) } else { 0.0 };
+        }
+    }
+}
+
+/// Template of a window whose bilinear taps all lie inside the image: the
+/// image bilinearly sampled on a patch one pixel larger on every side, then
+/// Scharr on the patch. Bilinear sampling and Scharr are both convolutions,
+/// so they commute: this equals sampling the level's Scharr images (as
+/// OpenCV does) without computing gradients of whole levels. `base` is the
+/// index of pixel (x0 - 1, y0 - 1); `P` (patch row length) is `S + 8`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn template_rows<const S: usize, const P: usize>(
+    data: &[u8],
+    base: usize,
+    pitch: usize,
+    f: [f32; 2],
+    win: usize,
+    patch: &mut [f32],
+    ti: &mut [f32],
+    tx: &mut [f32],
+    ty: &mut [f32],
+) {
+    let (wx, wy) = ([1.0 - f[0], f[0]], [1.0 - f[1], f[1]]);
+    let mut top = [0f32; P];
+    hlerp(&data[base..], wx, &mut top);
+    for (r, row) in patch.chunks_exact_mut(P).take(win + 2).enumerate() {
+        let mut bot = [0f32; P];
+        hlerp(&data[base + (r + 1) * pitch..], wx, &mut bot);
+        for k in 0..P {
+            row[k] = wy[0] * top[k] + wy[1] * bot[k];
+        }
+        top = bot;
+    }
+    // Scharr is 32x the unit gradient.
+    const C: f32 = 1.0 / 32.0;
+    for r in 0..win {
+        let (a, b, c) = (&patch[r * P..][..P], &patch[(r + 1) * P..][..P], &patch[(r + 2) * P..][..P]);
+        let (i, gx, gy) = (&mut ti[r * S..][..S], &mut tx[r * S..][..S], &mut ty[r * S..][..S]);
+        for k in 0..S {
+            i[k] = b[k + 1];
+            gx[k] = (3.0 * (a[k + 2] - a[k]) + 10.0 * (b[k + 2] - b[k]) + 3.0 * (c[k + 2] - c[k])) * C;
+            gy[k] = (3.0 * (c[k] - a[k]) + 10.0 * (c[k + 1] - a[k + 1]) + 3.0 * (c[k + 2] - a[k + 2])) * C;
+        }
+    }
+}
+
+/// Runs [`template_rows`] with the stride and patch length as constants.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn template_fast(
+    stride: usize,
+    data: &[u8],
+    base: usize,
+    pitch: usize,
+    f: [f32; 2],
+    win: usize,
+    patch: &mut [f32],
+    ti: &mut [f32],
+    tx: &mut [f32],
+    ty: &mut [f32],
+) -> Option<()> {
+    let args = (data, base, pitch, f, win);
+    match stride {
+        8 => template_rows::<8, 16>(args.0, args.1, args.2, args.3, args.4, patch, ti, tx, ty),
+        16 => template_rows::<16, 24>(args.0, args.1, args.2, args.3, args.4, patch, ti, tx, ty),
+        24 => template_rows::<24, 32>(args.0, args.1, args.2, args.3, args.4, patch, ti, tx, ty),
+        32 => template_rows::<32, 40>(args.0, args.1, args.2, args.3, args.4, patch, ti, tx, ty),
+        _ => return None,
+    }
+    Some(())
+}
+
+/// Scharr gradients (x, y) at whole pixels of the block with top-left
+/// (x0, y0), `rows` by `cols`, into `gx`/`gy` (rows `cols` apart, unit
+/// scale); zero at pixels outside the image, as OpenCV pads derivatives,
+/// so pixels beyond the border add nothing to G and b. Inside, reflect-101
+/// neighbours, as the level's border.
+#[allow(clippy::too_many_arguments)]
+fn grad_block(p: &Plane<'_, u8>, x0: isize, y0: isize, cols: usize, rows: usize, gx: &mut [f32], gy: &mut [f32]) {
+    const C: f32 = 1.0 / 32.0;
+    let (w, h) = (p.w as isize, p.h as isize);
+    // Columns inside the image, as a range of block columns.
+    let c0 = (-x0).clamp(0, cols as isize) as usize;
+    let c1 = (w - x0).clamp(c0 as isize, cols as isize) as usize;
+    let direct = p.fast(x0 + c0 as isize - 1, y0 - 1, c1 - c0 + 2, rows + 2).is_some();
+    for r in 0..rows {
+        let (ox, oy) = (&mut gx[r * cols..][..cols], &mut gy[r * cols..][..cols]);
+        ox.fill(0.0);
+        oy.fill(0.0);
+        let y = y0 + r as isize;
+        if y < 0 || y >= h || c0 >= c1 {
+            continue;
+        }
+        if direct {
+            let at = |dy: isize| {
+                let i = p.origin as isize + (y + dy) * p.pitch as isize + x0 + c0 as isize - 1;
+                &p.data[i as usize..][..c1 - c0 + 2]
+            };
+            let (a, b, c) = (at(-1), at(0), at(1));
+            for (k, (vx, vy)) in ox[c0..c1].iter_mut().zip(oy[c0..c1].iter_mut()).enumerate() {
+                let v = |j: usize| 3.0 * f32::from(a[j]) + 10.0 * f32::from(b[j]) + 3.0 * f32::from(c[j]);
+                let d = |j: usize| f32::from(c[j]) - f32::from(a[j]);
+                *vx = (v(k + 2) - v(k)) * C;
+                *vy = (3.0 * (d(k) + d(k + 2)) + 10.0 * d(k + 1)) * C;
+            }
+        } else {
+            for k in c0..c1 {
+                let x = x0 + k as isize;
+                let at = |dx: isize, dy: isize| img_at(p, x + dx, y + dy);
+                ox[k] =
+                    (3.0 * (at(1, -1) - at(-1, -1)) + 10.0 * (at(1, 0) - at(-1, 0)) + 3.0 * (at(1, 1) - at(-1, 1))) * C;
+                oy[k] =
+                    (3.0 * (at(-1, 1) - at(-1, -1)) + 10.0 * (at(0, 1) - at(0, -1)) + 3.0 * (at(1, 1) - at(1, -1))) * C;
             }
         }
     }
 }
 
+/// Bilinear sample of a small dense block (rows `pitch` apart) with
+/// sub-pixel offset `f`: `win` rows of `stride`, the padding columns zero.
+fn bilerp_block(src: &[f32], pitch: usize, f: [f32; 2], win: usize, stride: usize, out: &mut [f32]) {
+    let w = weights(f[0], f[1]);
+    for (r, o) in out.chunks_exact_mut(stride).take(win).enumerate() {
+        let (r0, r1) = (&src[r * pitch..][..win + 1], &src[(r + 1) * pitch..][..win + 1]);
+        for (j, v) in o[..win].iter_mut().enumerate() {
+            *v = w[0] * r0[j] + w[1] * r0[j + 1] + w[2] * r1[j] + w[3] * r1[j + 1];
+        }
+        o[win..].fill(0.0);
+    }
+}
+
+/// The spatial gradient matrix G = sum (gx^2, gx gy, gy^2) of the template
+/// [3.7], in `S`-wide lane accumulators.
+#[inline(always)]
+fn gram<const S: usize>(tx: &[f32], ty: &[f32], rows: usize) -> [f32; 3] {
+    let (mut l11, mut l12, mut l22) = ([0f32; S], [0f32; S], [0f32; S]);
+    for (gx, gy) in tx.chunks_exact(S).zip(ty.chunks_exact(S)).take(rows) {
+        for k in 0..S {
+            l11[k] += gx[k] * gx[k];
+            l12[k] += gx[k] * gy[k];
+            l22[k] += gy[k] * gy[k];
+        }
+    }
+    [l11.iter().sum(), l12.iter().sum(), l22.iter().sum()]
+}
+
+/// Fast path of [`newton_rhs`]; `wy` carries the gain.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn newton_rows<const S: usize>(
+    data: &[u8],
+    base: usize,
+    pitch: usize,
+    wx: [f32; 2],
+    wy: [f32; 2],
+    rows: usize,
+    ti: &[f32],
+    tx: &[f32],
+    ty: &[f32],
+) -> [f32; 2] {
+    let (mut ax, mut ay) = ([0f32; S], [0f32; S]);
+    let mut top = [0f32; S];
+    hlerp(&data[base..], wx, &mut top);
+    for r in 0..rows {
+        let mut bot = [0f32; S];
+        hlerp(&data[base + (r + 1) * pitch..], wx, &mut bot);
+        let k0 = r * S;
+        let (i, gx, gy) = (&ti[k0..][..S], &tx[k0..][..S], &ty[k0..][..S]);
+        for k in 0..S {
+            let e = i[k] - (wy[0] * top[k] + wy[1] * bot[k]);
+            ax[k] += e * gx[k];
+            ay[k] += e * gy[k];
+        }
+        top = bot;
+    }
+    [ax.iter().sum(), ay.iter().sum()]
+}
+
 /// The right-hand side of the Newton step, `b = sum (I - gain J) grad I`,
-/// the next image sampled on the fly. Per-position accumulators keep the
-/// loop element-wise so the compiler vectorises it.
+/// the next image `J` sampled on the fly at sub-pixel offset `f`.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn newton_rhs(
     p: &Plane<'_, u8>,
     x0: isize,
     y0: isize,
-    w: [f32; 4],
+    f: [f32; 2],
     win: usize,
     stride: usize,
     ti: &[f32],
@@ -222,39 +475,57 @@ fn newton_rhs(
     ty: &[f32],
     gain: f32,
 ) -> [f32; 2] {
+    let (wx, wy) = ([1.0 - f[0], f[0]], [(1.0 - f[1]) * gain, f[1] * gain]);
+    if let Some(b) = block_base(p, x0, y0, stride, win)
+        .and_then(|base| with_stride!(stride, newton_rows(p.data, base, p.pitch, wx, wy, win, ti, tx, ty)))
+    {
+        return b;
+    }
+    let w = weights(f[0], f[1]);
     let w = [w[0] * gain, w[1] * gain, w[2] * gain, w[3] * gain];
-    let Some(base) = p.fast(x0, y0, stride + 1, win + 1).filter(|_| stride <= MAX_STRIDE) else {
-        let (mut bx, mut by) = (0f32, 0f32);
-        for r in 0..win {
-            for j in 0..win {
-                let k = r * stride + j;
-                let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
-                let e = ti[k] - jv;
-                bx += e * tx[k];
-                by += e * ty[k];
-            }
-        }
-        return [bx, by];
-    };
-    let (mut ax, mut ay) = ([0f32; MAX_STRIDE], [0f32; MAX_STRIDE]);
-    let (mut j0, mut j1) = ([0f32; MAX_STRIDE + 1], [0f32; MAX_STRIDE + 1]);
+    let (mut bx, mut by) = (0f32, 0f32);
     for r in 0..win {
-        let r0 = &p.data[base + r * p.pitch..][..stride + 1];
-        let r1 = &p.data[base + (r + 1) * p.pitch..][..stride + 1];
-        for ((a, b), (&u, &v)) in j0.iter_mut().zip(j1.iter_mut()).zip(r0.iter().zip(r1)) {
-            *a = f32::from(u);
-            *b = f32::from(v);
-        }
-        let k0 = r * stride;
-        let (i, gx, gy) = (&ti[k0..][..stride], &tx[k0..][..stride], &ty[k0..][..stride]);
-        for k in 0..stride {
-            let jv = w[0] * j0[k] + w[1] * j0[k + 1] + w[2] * j1[k] + w[3] * j1[k + 1];
-            let e = i[k] - jv;
-            ax[k] += e * gx[k];
-            ay[k] += e * gy[k];
+        for j in 0..win {
+            let k = r * stride + j;
+            let e = ti[k] - bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
+            bx += e * tx[k];
+            by += e * ty[k];
         }
     }
-    [ax[..stride].iter().sum(), ay[..stride].iter().sum()]
+    [bx, by]
+}
+
+/// Fast path of [`window_stats`]: sums of `J` and `|I - gain J|` over the
+/// first `win` columns.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn stats_rows<const S: usize>(
+    data: &[u8],
+    base: usize,
+    pitch: usize,
+    wx: [f32; 2],
+    wy: [f32; 2],
+    rows: usize,
+    win: usize,
+    ti: &[f32],
+    gain: f32,
+) -> (f32, f32) {
+    let mask: [f32; S] = core::array::from_fn(|k| if k < win { 1.0 } else { 0.0 });
+    let (mut sj, mut sa) = ([0f32; S], [0f32; S]);
+    let mut top = [0f32; S];
+    hlerp(&data[base..], wx, &mut top);
+    for r in 0..rows {
+        let mut bot = [0f32; S];
+        hlerp(&data[base + (r + 1) * pitch..], wx, &mut bot);
+        let i = &ti[r * S..][..S];
+        for k in 0..S {
+            let jv = wy[0] * top[k] + wy[1] * bot[k];
+            sj[k] += mask[k] * jv;
+            sa[k] += mask[k] * (i[k] - gain * jv).abs();
+        }
+        top = bot;
+    }
+    (sj.iter().sum(), sa.iter().sum())
 }
 
 /// Mean of the next window and mean absolute difference to the template
@@ -264,31 +535,22 @@ fn window_stats(
     p: &Plane<'_, u8>,
     x0: isize,
     y0: isize,
-    w: [f32; 4],
+    f: [f32; 2],
     win: usize,
     stride: usize,
     ti: &[f32],
     gain: f32,
 ) -> (f32, f32) {
-    let (mut sj, mut sa) = (0f32, 0f32);
     let n = (win * win) as f32;
-    if let Some(base) = p.fast(x0, y0, win + 1, win + 1) {
-        for r in 0..win {
-            let r0 = &p.data[base + r * p.pitch..][..win + 1];
-            let r1 = &p.data[base + (r + 1) * p.pitch..][..win + 1];
-            let t = &ti[r * stride..][..win];
-            for j in 0..win {
-                let jv = w[0] * f32::from(r0[j])
-                    + w[1] * f32::from(r0[j + 1])
-                    + w[2] * f32::from(r1[j])
-                    + w[3] * f32::from(r1[j + 1]);
-                sj += jv;
-                sa += (t[j] - gain * jv).abs();
-            }
-        }
+    let (wx, wy) = ([1.0 - f[0], f[0]], [1.0 - f[1], f[1]]);
+    if let Some((sj, sa)) = block_base(p, x0, y0, stride, win)
+        .and_then(|base| with_stride!(stride, stats_rows(p.data, base, p.pitch, wx, wy, win, win, ti, gain)))
+    {
         return (sj / n, sa / n);
     }
     // Near the border: the padding is the mirror img_at computes, so one path serves.
+    let w = weights(f[0], f[1]);
+    let (mut sj, mut sa) = (0f32, 0f32);
     for r in 0..win {
         for j in 0..win {
             let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
@@ -319,6 +581,9 @@ impl Tracker {
             ti: vec![0.0; n],
             tx: vec![0.0; n],
             ty: vec![0.0; n],
+            patch: vec![0.0; (params.window + 2) * (params.window.next_multiple_of(LANES) + 8)],
+            gxi: vec![0.0; (params.window + 1) * (params.window + 1)],
+            gyi: vec![0.0; (params.window + 1) * (params.window + 1)],
             back: vec![[0.0; 2]; capacity],
             back_status: vec![LkStatus::Tracked; capacity],
             back_err: vec![0.0; capacity],
@@ -381,6 +646,32 @@ impl Tracker {
         Ok(())
     }
 
+    /// Samples the template (image and unit gradients of the previous level)
+    /// of the window with top-left pixel (x0, y0) and sub-pixel offset `f`.
+    fn template(&mut self, p: &Plane<'_, u8>, x0: isize, y0: isize, f: [f32; 2], win: usize, stride: usize) {
+        let interior = x0 >= 0 && y0 >= 0 && x0 + (win as isize) < p.w as isize && y0 + (win as isize) < p.h as isize;
+        if interior {
+            let (ti, tx, ty) = (&mut self.ti[..], &mut self.tx[..], &mut self.ty[..]);
+            let done = p
+                .fast(x0 - 1, y0 - 1, stride + 9, win + 3)
+                .and_then(|base| template_fast(stride, p.data, base, p.pitch, f, win, &mut self.patch, ti, tx, ty));
+            if done.is_some() {
+                for ((i, gx), gy) in
+                    ti.chunks_exact_mut(stride).zip(tx.chunks_exact_mut(stride)).zip(ty.chunks_exact_mut(stride))
+                {
+                    i[win..].fill(0.0);
+                    gx[win..].fill(0.0);
+                    gy[win..].fill(0.0);
+                }
+                return;
+            }
+        }
+        sample(p, x0, y0, f, win, stride, 1.0, &mut self.ti, img_at);
+        grad_block(p, x0, y0, win + 1, win + 1, &mut self.gxi, &mut self.gyi);
+        bilerp_block(&self.gxi, win + 1, f, win, stride, &mut self.tx);
+        bilerp_block(&self.gyi, win + 1, f, win, stride, &mut self.ty);
+    }
+
     /// One point through all levels.
     fn track_one(
         &mut self,
@@ -418,24 +709,15 @@ impl Tracker {
                 }
                 continue;
             }
-            let tw = weights(pp[0] - half - px0, pp[1] - half - py0);
+            let tf = [pp[0] - half - px0, pp[1] - half - py0];
             let (ix0, iy0) = (px0 as isize, py0 as isize);
-            let (pimg, pgx, pgy) = (Plane::new(&lp.img, lp), Plane::new(&lp.gx, lp), Plane::new(&lp.gy, lp));
+            let pimg = Plane::new(&lp.img, lp);
             let nimg = Plane::new(&ln.img, ln);
-            sample(&pimg, ix0, iy0, tw, win, stride, 1.0, &mut self.ti, img_at);
-            // Scharr is 32x the unit gradient.
-            sample(&pgx, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.tx, grad_at);
-            sample(&pgy, ix0, iy0, tw, win, stride, 1.0 / 32.0, &mut self.ty, grad_at);
-            // G in eight lanes (the rows are padded to a multiple of eight).
-            let (mut l11, mut l12, mut l22) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
-            for (gx, gy) in self.tx.chunks_exact(LANES).zip(self.ty.chunks_exact(LANES)) {
-                for k in 0..LANES {
-                    l11[k] += gx[k] * gx[k];
-                    l12[k] += gx[k] * gy[k];
-                    l22[k] += gy[k] * gy[k];
-                }
-            }
-            let (a11, a12, a22): (f32, f32, f32) = (l11.iter().sum(), l12.iter().sum(), l22.iter().sum());
+            self.template(&pimg, ix0, iy0, tf, win, stride);
+            let [a11, a12, a22] = with_stride!(stride, gram(&self.tx, &self.ty, win)).unwrap_or_else(|| {
+                let g = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(u, v)| u * v).sum::<f32>();
+                [g(&self.tx, &self.tx), g(&self.tx, &self.ty), g(&self.ty, &self.ty)]
+            });
             let det = a11 * a22 - a12 * a12;
             // OpenCV's normalisation: G of Scharr (32x) gradients scaled by 2^-20,
             // i.e. our unit-gradient G / 1024, per window pixel.
@@ -467,16 +749,16 @@ impl Tracker {
                     status = LkStatus::OutOfImage;
                     break;
                 }
-                let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
+                let nf = [q[0] - half - qx0, q[1] - half - qy0];
                 if self.params.gain {
                     // Photometric model J' = gain J, gain from the window means.
-                    let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, 1.0);
+                    let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, 1.0);
                     if mean_j > 1.0 {
                         gain = (mean_i / mean_j).clamp(0.5, 2.0);
                     }
                 }
                 let [bx, by] =
-                    newton_rhs(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, &self.tx, &self.ty, gain);
+                    newton_rhs(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, &self.tx, &self.ty, gain);
                 let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
                 q = [q[0] + d[0], q[1] + d[1]];
                 if d[0] * d[0] + d[1] * d[1] <= eps_level * eps_level {
@@ -495,11 +777,11 @@ impl Tracker {
                 // A coarse level that ran off the image says nothing: keep the flow from above.
                 continue;
             }
-            flow = [q[0] / scale - p0[0], q[1] / scale - p0[1]];
+            flow = [(q[0] - pp[0]) / scale, (q[1] - pp[1]) / scale];
             if level == 0 {
                 let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
-                let nw = weights(q[0] - half - qx0, q[1] - half - qy0);
-                err = window_stats(&nimg, qx0 as isize, qy0 as isize, nw, win, stride, &self.ti, gain).1;
+                let nf = [q[0] - half - qx0, q[1] - half - qy0];
+                err = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, gain).1;
             }
         }
         ([p0[0] + flow[0], p0[1] + flow[1]], status, err)
@@ -644,5 +926,71 @@ mod tests {
             next
         );
         assert!(Tracker::new(LkParams { window: 20, ..LkParams::default() }, 1).is_err());
+    }
+    /// Both template paths (Scharr of the interpolated patch inside, whole-
+    /// pixel gradients zero outside the image near the border) against
+    /// bilinear sampling of the level's precomputed Scharr images.
+    #[test]
+    fn template_matches_sampled_scharr_images() {
+        let (w, h) = (90, 70);
+        let img = wave(w, h, 0.3, -0.2);
+        let mut pyr = Pyramid::new(w, h, 0).unwrap();
+        pyr.build(&img.view()).unwrap();
+        let l = pyr.level(0);
+        let gat = |g: &[i16], x: isize, y: isize| {
+            if x < 0 || y < 0 || x >= w as isize || y >= h as isize {
+                0.0
+            } else {
+                f32::from(g[l.origin() + y as usize * l.pitch + x as usize]) / 32.0
+            }
+        };
+        for win in [7usize, 21, 31, 41] {
+            let mut t = Tracker::new(LkParams { window: win, ..LkParams::default() }, 1).unwrap();
+            let stride = win.next_multiple_of(LANES);
+            let plane = Plane::new(&l.img, l);
+            for (x0, y0) in [
+                (30isize, 20isize),
+                (0, 0),
+                (-5, 10),
+                (w as isize - win as isize - 1, 40),
+                (70, 55),
+                (-20, -20),
+                (-40, -40),
+            ] {
+                for f in [[0.0f32, 0.0], [0.25, 0.75], [0.9, 0.1]] {
+                    t.template(&plane, x0, y0, f, win, stride);
+                    let wt = weights(f[0], f[1]);
+                    for r in 0..win {
+                        for j in 0..stride {
+                            let k = r * stride + j;
+                            let (x, y) = (x0 + j as isize, y0 + r as isize);
+                            let want = |g: &[i16]| {
+                                if j >= win {
+                                    0.0
+                                } else {
+                                    wt[0] * gat(g, x, y)
+                                        + wt[1] * gat(g, x + 1, y)
+                                        + wt[2] * gat(g, x, y + 1)
+                                        + wt[3] * gat(g, x + 1, y + 1)
+                                }
+                            };
+                            let (ex, ey) = (want(&l.gx), want(&l.gy));
+                            assert!(
+                                (t.tx[k] - ex).abs() < 1e-3,
+                                "gx win {win} at {x0},{y0} {f:?} [{r},{j}]: {} vs {ex}",
+                                t.tx[k]
+                            );
+                            assert!(
+                                (t.ty[k] - ey).abs() < 1e-3,
+                                "gy win {win} at {x0},{y0} {f:?} [{r},{j}]: {} vs {ey}",
+                                t.ty[k]
+                            );
+                            let ei = if j >= win { 0.0 } else { bilerp(&plane, x, y, wt, img_at) };
+                            assert!((t.ti[k] - ei).abs() < 1e-3, "img win {win} at {x0},{y0} [{r},{j}]");
+                        }
+                    }
+                }
+            }
+        }
     }
 }

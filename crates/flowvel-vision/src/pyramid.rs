@@ -27,13 +27,21 @@ pub struct Level {
     pub img: Vec<u8>,
     pub gx: Vec<i16>,
     pub gy: Vec<i16>,
+    /// Whether `gx`/`gy` hold this frame's gradients (the tracker does not
+    /// need them; detection asks for them with [`Pyramid::ensure_gradients`]).
+    grads: bool,
 }
 
 impl Level {
     fn new(width: usize, height: usize) -> Self {
         let pitch = width + 2 * PAD;
         let n = pitch * (height + 2 * PAD);
-        Self { width, height, pitch, img: vec![0; n], gx: vec![0; n], gy: vec![0; n] }
+        Self { width, height, pitch, img: vec![0; n], gx: vec![0; n], gy: vec![0; n], grads: false }
+    }
+
+    /// Whether the gradients are those of the current image.
+    pub fn has_gradients(&self) -> bool {
+        self.grads
     }
 
     /// Index of logical pixel (0, 0) in the padded buffers.
@@ -178,15 +186,28 @@ impl Pyramid {
         self.levels[0].height
     }
 
-    /// Builds every level from `frame` (same size as at construction).
+    /// Builds every level from `frame` (same size as at construction), with
+    /// the gradients of every level.
     pub fn build(&mut self, frame: &GrayView<'_>) -> Result<(), VisionError> {
         self.build_up_to(frame, usize::MAX)
     }
 
-    /// Builds levels `0..=max_level` only: with a good predicted position the
-    /// tracker needs no coarse levels, and skipping them saves their
-    /// decimation and gradients.
+    /// Builds levels `0..=max_level` only, with their gradients: with a good
+    /// predicted position the tracker needs no coarse levels, and skipping
+    /// them saves their decimation.
     pub fn build_up_to(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
+        self.build_images(frame, max_level)?;
+        for i in 0..self.built {
+            self.ensure_gradients(i);
+        }
+        Ok(())
+    }
+
+    /// Builds the images of levels `0..=max_level` without gradients: all
+    /// the tracker reads (it takes the template's gradients from the image
+    /// around each point). Gradients follow on demand, see
+    /// [`Pyramid::ensure_gradients`].
+    pub fn build_images(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
         let (w, h) = (self.width(), self.height());
         if frame.width() != w || frame.height() != h {
             return Err(VisionError::SizeMismatch {
@@ -209,15 +230,24 @@ impl Pyramid {
         // the decimation and the gradients then read the padding directly
         // and run one branch-free loop over every row.
         self.levels[0].fill_border();
-        scharr(&mut self.levels[0]);
+        self.levels[0].grads = false;
         for i in 1..n {
             let (lo, hi) = self.levels.split_at_mut(i);
             pyr_down(&lo[i - 1], &mut hi[0], &mut self.tmp);
             hi[0].fill_border();
-            scharr(&mut hi[0]);
+            hi[0].grads = false;
         }
         self.built = n;
         Ok(())
+    }
+
+    /// Computes the Scharr gradients of built level `i` unless already done
+    /// for this frame (detection scores corners from them).
+    pub fn ensure_gradients(&mut self, i: usize) {
+        if i < self.built && !self.levels[i].grads {
+            scharr(&mut self.levels[i]);
+            self.levels[i].grads = true;
+        }
     }
 }
 

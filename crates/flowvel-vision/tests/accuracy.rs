@@ -70,7 +70,7 @@ fn middlebury(name: &str, ref_median: f64) {
     let med = median(&mut epe);
     let below1 = epe.iter().filter(|e| **e < 1.0).count() as f64 / n as f64;
     eprintln!(
-        "{name}: {} corners, tracked {share:.3}, median EPE {med:.3} px, p90 {:.3}, <1px {below1:.3}",
+        "{name}: {} corners, tracked {share:.3}, median EPE {med:.6} px, p90 {:.3}, <1px {below1:.3}",
         pts.len(),
         epe[n * 9 / 10]
     );
