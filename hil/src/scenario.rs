@@ -275,7 +275,8 @@ pub struct PipelineSection {
     /// LK window, px, and pyramid levels above the base.
     pub window: usize,
     pub levels: usize,
-    /// Levels used while the IMU prediction is fresh.
+    /// Levels tracked first while the IMU prediction is fresh (points not
+    /// converging near their prediction fall back to all levels).
     pub predicted_levels: usize,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,

@@ -349,6 +349,9 @@ pub struct FlightSummary {
     pub time_ms: std::collections::BTreeMap<String, Summary>,
     pub overruns: u64,
     pub detect_deferred: u64,
+    /// Feature tracks whose prediction was off and that were tracked again
+    /// through every pyramid level.
+    pub retracked: u64,
     pub no_fix: std::collections::BTreeMap<String, u64>,
     pub link_bad_frames: u64,
     pub estimates_received_by_autopilot: u64,
@@ -447,6 +450,7 @@ impl FlightLog {
             time_ms,
             overruns: c.overruns,
             detect_deferred: c.detect_deferred,
+            retracked: c.retracked,
             no_fix,
             link_bad_frames: self.link_bad_frames,
             estimates_received_by_autopilot: a.vision_speed + a.odometry + a.optical_flow,

@@ -82,10 +82,12 @@ pub struct RuntimeConfig {
     pub predict: bool,
     /// Forward rejection from the IMU-predicted velocity (else backward, robust).
     pub forward_reject: bool,
-    /// Pyramid levels above the base built and tracked while the prediction
-    /// is fresh (a fix less than 250 ms old); the full `features.lk.max_level`
-    /// otherwise. The prediction leaves sub-pixel residuals, so coarse levels
-    /// only cost time.
+    /// Pyramid levels above the base built and tracked first while the
+    /// prediction is fresh (a fix less than 250 ms old); the full
+    /// `features.lk.max_level` otherwise. The prediction leaves sub-pixel
+    /// residuals, so coarse levels only cost time; points that do not
+    /// converge near their prediction (another plane, a mover) fall back to
+    /// every level (`features.fallback_radius`), counted in `retracked`.
     pub predicted_levels: usize,
     pub imu_stale_us: u64,
     pub sonar_stale_us: u64,
@@ -147,6 +149,8 @@ pub struct Counters {
     pub ranges: u64,
     pub sonar_errors: u64,
     pub resets: u64,
+    /// Feature tracks that fell back from the predicted levels to all levels.
+    pub retracked: u64,
 }
 
 /// The outcome of one processed frame (large but `Copy`, returned by value
@@ -507,6 +511,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             None => self.fs.track(|p| p).map(|t| t.len()),
         };
         self.times.record(Stage::Track, self.scaled(t));
+        self.counters.retracked += self.fs.last_retracked() as u64;
         if tracked.is_err() {
             return Err(NoFix::TooFewTracks);
         }

@@ -26,6 +26,16 @@ pub struct FeatureSetParams {
     /// levels, 0..255) are dropped as [`LkStatus::LargeResidual`]: LK itself
     /// happily "tracks" into a black frame.
     pub max_residual: f32,
+    /// When a frame is loaded with fewer levels than `lk.max_level` (the
+    /// positions are predicted), a point is accepted from those levels only
+    /// if LK converged within this many pixels (times 2^levels) of its
+    /// prediction; the others are tracked again through every level, which
+    /// are then built. A prediction that is off by more than this (a point
+    /// on another plane, a mover) costs a second search. On flat or
+    /// repetitive texture LK can still settle on a false match near a wrong
+    /// prediction (2 of 40 points 13 px off, `tests/fallback.rs`, with one
+    /// coarse level): the solve's outlier rejection sees those.
+    pub fallback_radius: f32,
 }
 
 impl Default for FeatureSetParams {
@@ -37,6 +47,7 @@ impl Default for FeatureSetParams {
             lk: LkParams::default(),
             detect: ShiTomasiParams::default(),
             max_residual: 40.0,
+            fallback_radius: 2.0,
         }
     }
 }
@@ -60,6 +71,9 @@ pub struct Feature {
     pub id: u64,
     pub age: u32,
     pub pos: [f32; 2],
+    /// Displacement over the last frame, pixels (zero when new): a
+    /// constant-velocity prediction for the next one.
+    pub flow: [f32; 2],
 }
 
 /// The workspace of the whole front end for one frame size.
@@ -77,6 +91,17 @@ pub struct FeatureSet {
     feats: Vec<Feature>,
     pts: Vec<[f32; 2]>,
     guess: Vec<[f32; 2]>,
+    /// The predictions, kept for the fallback test.
+    guess0: Vec<[f32; 2]>,
+    /// Points tracked again through every level, and their scratch buffers.
+    retry: Vec<usize>,
+    sub_pts: Vec<[f32; 2]>,
+    sub_next: Vec<[f32; 2]>,
+    sub_status: Vec<LkStatus>,
+    sub_err: Vec<f32>,
+    /// Levels the loaded frame was built with (`0..=loaded_level`).
+    loaded_level: usize,
+    retried: usize,
     status: Vec<LkStatus>,
     err: Vec<f32>,
     tracks: Vec<Track>,
@@ -89,6 +114,9 @@ impl FeatureSet {
     pub fn new(width: usize, height: usize, params: FeatureSetParams) -> Result<Self, VisionError> {
         if params.max_features == 0 || params.grid_cols == 0 || params.grid_rows == 0 {
             return Err(VisionError::BadParameter("max_features and grid must be positive"));
+        }
+        if params.fallback_radius.is_nan() || params.fallback_radius < 0.0 {
+            return Err(VisionError::BadParameter("fallback_radius must be a non-negative number of pixels"));
         }
         let n = params.max_features;
         let detect = ShiTomasiParams { max_corners: params.detect.max_corners.max(n), ..params.detect };
@@ -105,6 +133,14 @@ impl FeatureSet {
             feats: Vec::with_capacity(n),
             pts: Vec::with_capacity(n),
             guess: Vec::with_capacity(n),
+            guess0: Vec::with_capacity(n),
+            retry: Vec::with_capacity(n),
+            sub_pts: Vec::with_capacity(n),
+            sub_next: Vec::with_capacity(n),
+            sub_status: Vec::with_capacity(n),
+            sub_err: Vec::with_capacity(n),
+            loaded_level: params.lk.max_level,
+            retried: 0,
             status: Vec::with_capacity(n),
             err: Vec::with_capacity(n),
             tracks: Vec::with_capacity(n),
@@ -152,7 +188,7 @@ impl FeatureSet {
     pub fn load_frame_levels(&mut self, frame: &GrayView<'_>, max_level: usize) -> Result<(), VisionError> {
         let l = max_level.min(self.params.lk.max_level);
         self.next.build_images(frame, l)?;
-        self.tracker.set_max_level(l);
+        self.loaded_level = l;
         self.loaded = true;
         Ok(())
     }
@@ -161,21 +197,37 @@ impl FeatureSet {
     /// `predict(position)` (the identity, or a position predicted from the
     /// gyro and velocity). Lost features are dropped; the rest age by one.
     pub fn track(&mut self, predict: impl Fn([f32; 2]) -> [f32; 2]) -> Result<&[Track], VisionError> {
+        self.track_with(|f| predict(f.pos))
+    }
+
+    /// As [`FeatureSet::track`], the prediction made from the whole feature
+    /// (e.g. its position plus its last flow).
+    pub fn track_with(&mut self, predict: impl Fn(&Feature) -> [f32; 2]) -> Result<&[Track], VisionError> {
         self.tracks.clear();
+        self.retried = 0;
         if !(self.has_prev && self.loaded) || self.feats.is_empty() {
             return Ok(&self.tracks);
         }
         self.pts.clear();
         self.guess.clear();
+        self.guess0.clear();
         self.status.clear();
         self.err.clear();
         for f in &self.feats {
+            let g = predict(f);
             self.pts.push(f.pos);
-            self.guess.push(predict(f.pos));
+            self.guess.push(g);
+            self.guess0.push(g);
             self.status.push(LkStatus::Tracked);
             self.err.push(0.0);
         }
+        let full = self.params.lk.max_level;
+        let first = self.loaded_level.min(full);
+        self.tracker.set_max_level(first);
         self.tracker.track(&self.prev, &self.next, &self.pts, &mut self.guess, &mut self.status, &mut self.err)?;
+        if first < full {
+            self.retrack_far(first, full)?;
+        }
         let (w, h) = (self.width as f32, self.height as f32);
         let mut keep = 0;
         for i in 0..self.feats.len() {
@@ -191,12 +243,66 @@ impl FeatureSet {
             }
             self.tracks.push(Track { id: f.id, age: f.age, prev: f.pos, next: q, status: st, error: self.err[i] });
             if st.is_tracked() {
-                self.feats[keep] = Feature { id: f.id, age: f.age + 1, pos: q };
+                let flow = [q[0] - f.pos[0], q[1] - f.pos[1]];
+                self.feats[keep] = Feature { id: f.id, age: f.age + 1, pos: q, flow };
                 keep += 1;
             }
         }
         self.feats.truncate(keep);
         Ok(&self.tracks)
+    }
+
+    /// The fallback of [`FeatureSetParams::fallback_radius`]: points that did
+    /// not converge near their prediction on levels `0..=first` are tracked
+    /// again from the prediction through all levels.
+    fn retrack_far(&mut self, first: usize, full: usize) -> Result<(), VisionError> {
+        let radius = self.params.fallback_radius * (1u32 << first.min(16)) as f32;
+        self.retry.clear();
+        for i in 0..self.pts.len() {
+            let (q, g) = (self.guess[i], self.guess0[i]);
+            let d2 = (q[0] - g[0]).powi(2) + (q[1] - g[1]).powi(2);
+            // NaN distances fail the test too.
+            if !(self.status[i] == LkStatus::Tracked && d2 <= radius * radius) {
+                self.retry.push(i);
+            }
+        }
+        self.retried = self.retry.len();
+        if self.retry.is_empty() {
+            return Ok(());
+        }
+        self.prev.extend_to(full);
+        self.next.extend_to(full);
+        self.sub_pts.clear();
+        self.sub_next.clear();
+        self.sub_status.clear();
+        self.sub_err.clear();
+        for &i in &self.retry {
+            self.sub_pts.push(self.pts[i]);
+            self.sub_next.push(self.guess0[i]);
+            self.sub_status.push(LkStatus::Tracked);
+            self.sub_err.push(0.0);
+        }
+        self.tracker.set_max_level(full);
+        self.tracker.track(
+            &self.prev,
+            &self.next,
+            &self.sub_pts,
+            &mut self.sub_next,
+            &mut self.sub_status,
+            &mut self.sub_err,
+        )?;
+        for (k, &i) in self.retry.iter().enumerate() {
+            self.guess[i] = self.sub_next[k];
+            self.status[i] = self.sub_status[k];
+            self.err[i] = self.sub_err[k];
+        }
+        Ok(())
+    }
+
+    /// Features of the last [`FeatureSet::track`] that were tracked again
+    /// through every level (see [`FeatureSetParams::fallback_radius`]).
+    pub fn last_retracked(&self) -> usize {
+        self.retried
     }
 
     fn cell_of(&self, p: [f32; 2]) -> usize {
@@ -252,7 +358,7 @@ impl FeatureSet {
             let n = self.detector.detect(self.next.level(0), &[rect], &self.pts, missing, &mut self.new_pts)?;
             for k in 0..n {
                 let p = self.new_pts[k];
-                self.feats.push(Feature { id: self.next_id, age: 0, pos: p });
+                self.feats.push(Feature { id: self.next_id, age: 0, pos: p, flow: [0.0; 2] });
                 self.pts.push(p);
                 self.next_id += 1;
             }

@@ -241,6 +241,20 @@ impl Pyramid {
         Ok(())
     }
 
+    /// Builds the missing images up to `max_level` from the levels already
+    /// built (no frame needed): a tracker that started on fewer levels falls
+    /// back to the coarse ones for the points that need them.
+    pub fn extend_to(&mut self, max_level: usize) {
+        let n = self.levels.len().min(max_level.saturating_add(1));
+        for i in self.built.max(1)..n {
+            let (lo, hi) = self.levels.split_at_mut(i);
+            pyr_down(&lo[i - 1], &mut hi[0], &mut self.tmp);
+            hi[0].fill_border();
+            hi[0].grads = false;
+        }
+        self.built = self.built.max(n);
+    }
+
     /// Computes the Scharr gradients of built level `i` unless already done
     /// for this frame (detection scores corners from them).
     pub fn ensure_gradients(&mut self, i: usize) {
@@ -400,5 +414,16 @@ mod tests {
         assert_eq!(p.level(3).width, 32);
         p.build(&img.view()).unwrap();
         assert_eq!(p.levels(), 3);
+        // Extending a partial build gives the same images as a full one.
+        let full = p.clone();
+        p.build_images(&img.view(), 0).unwrap();
+        assert_eq!(p.levels(), 1);
+        p.extend_to(5);
+        assert_eq!(p.levels(), 3);
+        for i in 0..3 {
+            assert_eq!(p.level(i).tight_img(), full.level(i).tight_img(), "level {i}");
+            assert_eq!(p.level(i).img, full.level(i).img, "border of level {i}");
+        }
+        assert!(!p.level(1).has_gradients() && full.level(1).has_gradients());
     }
 }

@@ -106,8 +106,8 @@ fn print_summary(s: &FlightSummary) {
         }
     }
     println!(
-        "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times; link bad frames {}; sonar NACKs {}",
-        s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.link_bad_frames, s.sonar_nacks
+        "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times; tracks retried on all levels {}; link bad frames {}; sonar NACKs {}",
+        s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.retracked, s.link_bad_frames, s.sonar_nacks
     );
     let nf: Vec<String> = s.no_fix.iter().filter(|(_, v)| **v > 0).map(|(k, v)| format!("{k} {v}")).collect();
     if !nf.is_empty() {

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use flowvel_vision::features::{FeatureSet, FeatureSetParams};
+use flowvel_vision::features::{FeatureSet, FeatureSetParams, Track};
 use flowvel_vision::io::load_gray;
 use flowvel_vision::{Detector, LkParams, LkStatus, Pyramid, ShiTomasiParams, Tracker};
 use serde::Serialize;
@@ -154,6 +154,18 @@ pub struct TrackSeqArgs {
     /// Write the timing summary as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Track every point from its last position through all pyramid levels
+    /// (OpenCV's calcOpticalFlowPyrLK workload). By default each point
+    /// starts at its position plus its last flow (new points: the mean flow)
+    /// on level 0 only, and falls back to all levels when it does not
+    /// converge near that prediction, as the flight loop does with the IMU.
+    #[arg(long)]
+    no_predict: bool,
+    /// With the prediction: pyramid levels above the base tracked first
+    /// (a point not converging within 2^N * 2 px of its prediction falls
+    /// back to all levels).
+    #[arg(long, default_value_t = 1)]
+    first_level: usize,
     #[command(flatten)]
     front: FrontArgs,
 }
@@ -190,6 +202,10 @@ struct SeqSummary {
     frames: usize,
     time_ms: SeqTimes,
     mean_features: f64,
+    /// Whether points started at a constant-flow prediction on level 0.
+    predicted: bool,
+    /// Share of point tracks that fell back to every pyramid level.
+    retracked_share: f64,
 }
 
 fn frames_in(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -223,7 +239,10 @@ pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
     let mut fs = FeatureSet::new(w, h, params)?.with_prefilter(args.front.prefilter);
     let mut out = String::from("frame,id,x0,y0,x1,y1,status\n");
     let (mut tp, mut td, mut tt, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut feats = 0usize;
+    let (mut feats, mut retracked, mut rows_total) = (0usize, 0usize, 0usize);
+    let mut rows: Vec<Track> = Vec::with_capacity(args.front.max_corners);
+    let first_level = if args.no_predict { params.lk.max_level } else { args.first_level.min(params.lk.max_level) };
+    let mut mean_flow = [0f32; 2];
     for (k, f) in files.iter().enumerate() {
         // Decoding is outside the timed work.
         let img = if k == 0 { first.clone() } else { load_gray(f)? };
@@ -231,11 +250,39 @@ pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
             bail!("{} is {}x{}, the sequence is {w}x{h}", f.display(), img.width, img.height);
         }
         let t0 = Instant::now();
-        fs.load_frame(&img.view())?;
+        fs.load_frame_levels(&img.view(), first_level)?;
         let t1 = Instant::now();
-        let tracks = fs.track(|p| p)?;
+        let tracks = if args.no_predict {
+            fs.track(|p| p)?
+        } else {
+            let m = mean_flow;
+            fs.track_with(|f| {
+                let d = if f.age > 0 { f.flow } else { m };
+                [f.pos[0] + d[0], f.pos[1] + d[1]]
+            })?
+        };
+        let t2 = Instant::now();
+        // The CSV rows are kept outside the timed work.
+        rows.clear();
+        rows.extend_from_slice(tracks);
+        let t2b = Instant::now();
+        retracked += fs.last_retracked();
+        rows_total += rows.len();
+        fs.top_up(args.front.max_corners)?;
+        // The next frame's prediction for new features: the mean flow of the tracked ones.
+        let (mut sum, mut n) = ([0f32; 2], 0u32);
+        for f in fs.features().iter().filter(|f| f.age > 0) {
+            sum = [sum[0] + f.flow[0], sum[1] + f.flow[1]];
+            n += 1;
+        }
+        if n > 0 {
+            mean_flow = [sum[0] / n as f32, sum[1] / n as f32];
+        }
+        let t3 = Instant::now();
+        fs.advance();
+        feats += fs.features().len();
         if k > 0 {
-            for t in tracks {
+            for t in &rows {
                 let _ = writeln!(
                     out,
                     "{},{},{},{},{},{},{}",
@@ -249,18 +296,13 @@ pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
                 );
             }
         }
-        let t2 = Instant::now();
-        fs.top_up(args.front.max_corners)?;
-        let t3 = Instant::now();
-        fs.advance();
-        feats += fs.features().len();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         // The first frame has nothing to track: its full detection is not a steady-state frame.
         if k > 0 {
             tp.push(ms(t0, t1));
             tt.push(ms(t1, t2));
-            td.push(ms(t2, t3));
-            tot.push(ms(t0, t3));
+            td.push(ms(t2b, t3));
+            tot.push(ms(t0, t2) + ms(t2b, t3));
         }
     }
     print!("{out}");
@@ -273,14 +315,17 @@ pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
             total: Summary3::of(&tot),
         },
         mean_features: feats as f64 / files.len() as f64,
+        predicted: !args.no_predict,
+        retracked_share: retracked as f64 / rows_total.max(1) as f64,
     };
     if let Some(j) = &args.json {
         std::fs::write(j, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("writing {}", j.display()))?;
     }
     eprintln!(
-        "{} frames, {:.1} features on average; per frame (median): pyramid {:.3} ms, track {:.3} ms, detect {:.3} ms, total {:.3} ms",
-        summary.frames, summary.mean_features, summary.time_ms.pyramid.median, summary.time_ms.track.median, summary.time_ms.detect.median, summary.time_ms.total.median
+        "{} frames, {:.1} features on average; per frame (median): pyramid {:.3} ms, track {:.3} ms, detect {:.3} ms, total {:.3} ms; {}",
+        summary.frames, summary.mean_features, summary.time_ms.pyramid.median, summary.time_ms.track.median, summary.time_ms.detect.median, summary.time_ms.total.median,
+        if summary.predicted { format!("predicted, {:.1} % of tracks fell back to all levels", 100.0 * summary.retracked_share) } else { "no prediction, all levels".to_string() }
     );
     Ok(())
 }

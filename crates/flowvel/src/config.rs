@@ -138,8 +138,12 @@ pub struct PipelineCfg {
     pub predict: bool,
     pub window: usize,
     pub levels: usize,
-    /// Levels used while the IMU prediction is fresh.
+    /// Levels tracked first while the IMU prediction is fresh; points that
+    /// do not converge near their prediction fall back to all `levels`.
     pub predicted_levels: usize,
+    /// How near (pixels, times 2^predicted_levels) a point must converge to
+    /// its prediction to skip the coarse levels.
+    pub fallback_radius_px: f64,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
     /// Share of the frame interval after which top-up detection waits for a later frame.
@@ -160,6 +164,7 @@ impl Default for PipelineCfg {
             window: 21,
             levels: 3,
             predicted_levels: 1,
+            fallback_radius_px: 2.0,
             topup_below: 0.9,
             detect_fraction: 0.6,
             imu_stale_ms: 100.0,
@@ -317,6 +322,7 @@ impl Config {
             features: FeatureSetParams {
                 max_features: q.max_features,
                 lk: LkParams { window: q.window, max_level: q.levels, ..LkParams::default() },
+                fallback_radius: q.fallback_radius_px as f32,
                 ..FeatureSetParams::default()
             },
             reject: q.reject.then(|| RejectConfig { solve, hypotheses: 32, ..RejectConfig::default() }),
