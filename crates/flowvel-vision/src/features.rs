@@ -31,7 +31,8 @@ pub struct FeatureSetParams {
     /// if LK converged within this many pixels (times 2^levels) of its
     /// prediction; the others are tracked again through every level, which
     /// are then built. A prediction that is off by more than this (a point
-    /// on another plane, a mover) costs a second search. On flat or
+    /// on another plane, a mover) costs a second search; when both searches
+    /// converge, the better match (lower residual) is kept. On flat or
     /// repetitive texture LK can still settle on a false match near a wrong
     /// prediction (2 of 40 points 13 px off, `tests/fallback.rs`, with one
     /// coarse level): the solve's outlier rejection sees those.
@@ -292,6 +293,17 @@ impl FeatureSet {
             &mut self.sub_err,
         )?;
         for (k, &i) in self.retry.iter().enumerate() {
+            // Two LK minima for one point when the fine levels converged,
+            // only far from the prediction: keep the better match.
+            let (s1, e1, s2, e2) = (self.status[i], self.err[i], self.sub_status[k], self.sub_err[k]);
+            let keep_first = match (s1 == LkStatus::Tracked, s2.is_tracked()) {
+                (true, true) => e1 <= e2 || e2.is_nan(),
+                (true, false) => true,
+                _ => false,
+            };
+            if keep_first {
+                continue;
+            }
             self.guess[i] = self.sub_next[k];
             self.status[i] = self.sub_status[k];
             self.err[i] = self.sub_err[k];

@@ -4,9 +4,14 @@
 //! previous image around the point) is sampled once; then Newton steps
 //! `d = G^-1 b` on the next image until the step is below epsilon. A window
 //! on a uniform pixel grid shifted by one sub-pixel offset has the *same*
-//! bilinear weights at every pixel, so sampling is four multiply-adds over
-//! contiguous rows; the compiler vectorises them. Windows reaching over the
-//! border fall back to clamped (replicated) sampling.
+//! bilinear weights at every pixel, so sampling is separable: each source
+//! row is blended horizontally once, then neighbouring rows vertically, in
+//! kernels whose row length is a compile-time constant (registers, no
+//! bounds checks; the compiler vectorises them). The template's gradients
+//! are Scharr of the interpolated patch, which equals interpolating Scharr
+//! images (both are convolutions), so no level needs gradient images.
+//! Windows touching the border take whole-pixel gradients that are zero
+//! outside the image, as OpenCV pads its derivatives.
 
 use crate::pyramid::{Level, Pyramid, PAD};
 use crate::VisionError;

@@ -1,13 +1,15 @@
-//! Gaussian image pyramid with Scharr gradients per level (SPEC section 8).
+//! Gaussian image pyramid (SPEC section 8), Scharr gradients on demand.
 //!
 //! Level 0 is a copy of the frame; level k+1 is the 5-tap Gaussian
 //! (1 4 6 4 1)/16 downsample of level k, as Bouguet's implementation and
-//! OpenCV's pyrDown (border reflect-101, size `(w+1)/2`). Each level carries
-//! its Scharr derivatives (3 10 3 smoothing, central difference, border
-//! replicate; scaled by 32 against the unit gradient), which the tracker
-//! uses for the template and the detector for the structure tensor. Built
-//! once per frame: the pyramid of frame k+1 becomes the previous one of the
-//! next step by a swap, never rebuilt.
+//! OpenCV's pyrDown (border reflect-101, size `(w+1)/2`). A level's Scharr
+//! derivatives (3 10 3 smoothing, central difference, border reflect-101;
+//! scaled by 32 against the unit gradient) are computed only when asked
+//! for: the detector needs them for the structure tensor, the tracker
+//! takes its template's gradients from the image around each point. Coarse
+//! levels can be added later ([`Pyramid::extend_to`]) for points whose
+//! prediction failed. Built once per frame: the pyramid of frame k+1
+//! becomes the previous one of the next step by a swap, never rebuilt.
 
 use crate::{GrayView, VisionError};
 
