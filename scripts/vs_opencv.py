@@ -10,12 +10,20 @@ speed:    a 640x480 sequence of a textured ground plane rendered from a real
           nadir photo; OpenCV on one thread (pyramid once per frame with
           buildOpticalFlowPyramid, LK for the tracked features,
           goodFeaturesToTrack with a mask for top-ups to 100) against
-          `flowvel track-seq` on the same frames; median time per frame and
-          the ratio, measured in the same run on the same machine.
+          `flowvel track-seq` on the same frames, both as the loop tracks
+          (each point starts at its last flow on pyramid levels 0-1 and falls
+          back to all levels when it does not converge near it) and with
+          `--no-predict` (OpenCV's workload: every level from the last
+          position). Median time per frame and the ratios, measured in the
+          same run on the same machine, alternating over --rounds rounds
+          (the median ratio is reported); also the median endpoint error of
+          every track against the rendered motion, for all three (each at
+          its own corners, so an indication, not the accuracy bar).
 
 Usage: scripts/vs_opencv.py [accuracy|speed|all] [--flowvel BIN] [--data DIR]
 Exit status 1 when a bar is missed (accuracy: median EPE and tracked share
-no worse than OpenCV's; speed: ratio <= 0.5).
+no worse than OpenCV's; speed: ratio <= 0.5 as the loop tracks, and a
+sequence EPE with the prediction within 5 % of the full search).
 """
 import argparse
 import json
@@ -95,20 +103,38 @@ def accuracy(binary, data):
     return ok_all, rows
 
 
+def sequence_map(k, cx, cy, w=640, h=480):
+    """Affine map of frame k: output pixel -> photo pixel, as (A, t)."""
+    ang = 0.004 * k
+    s = 1.0 + 0.0008 * k
+    tx, ty = cx + 1.5 * k, cy + 0.8 * k
+    c, sn = np.cos(ang) / s, np.sin(ang) / s
+    a = np.array([[c, -sn], [sn, c]])
+    t = np.array([tx - c * w / 2 + sn * h / 2, ty - sn * w / 2 - c * h / 2])
+    return a, t
+
+
+def true_next(k, p, cx, cy):
+    """Where the ground point under pixel p of frame k appears in frame k+1."""
+    a0, t0 = sequence_map(k, cx, cy)
+    a1, t1 = sequence_map(k + 1, cx, cy)
+    photo = a0 @ p.T + t0[:, None]
+    return np.linalg.solve(a1, photo - t1[:, None]).T
+
+
 def render_sequence(data, out_dir, frames=120, w=640, h=480):
-    """A camera flying over the Seneca photo: 1.5 px/frame forward, a slow yaw and a small scale change."""
+    """A camera flying over the Seneca photo: 1.5 px/frame forward, a slow yaw and a small scale change.
+    Returns the centre (cx, cy) the truth maps need."""
     photo = cv2.imread(os.path.join(data, "aerial", "seneca_IMG_0544.jpg"), cv2.IMREAD_GRAYSCALE)
     photo = cv2.resize(photo, (photo.shape[1] // 2, photo.shape[0] // 2), interpolation=cv2.INTER_AREA)
     cx, cy = photo.shape[1] / 2 - 200, photo.shape[0] / 2 - 100
     for k in range(frames):
-        ang = 0.004 * k
-        s = 1.0 + 0.0008 * k
-        tx, ty = cx + 1.5 * k, cy + 0.8 * k
-        c, sn = np.cos(ang) / s, np.sin(ang) / s
+        a, t = sequence_map(k, cx, cy, w, h)
         # Maps output pixels to photo pixels.
-        m = np.array([[c, -sn, tx - c * w / 2 + sn * h / 2], [sn, c, ty - sn * w / 2 - c * h / 2]], np.float32)
+        m = np.hstack([a, t[:, None]]).astype(np.float32)
         img = cv2.warpAffine(photo, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
         cv2.imwrite(os.path.join(out_dir, f"frame_{k:04d}.png"), img)
+    return cx, cy
 
 
 def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
@@ -121,12 +147,13 @@ def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
     rebuilds, measured separately in the same loop:
         fair = t_pyr_with_derivatives + (t_lk - 2 t_pyr_plain - (t_pyr_with_derivatives - t_pyr_plain)) + t_detect
              = t_lk - t_pyr_plain + t_detect
-    Returns (fair, raw) arrays in ms, raw = what a Python user pays.
+    Returns (fair, raw, tracks): the arrays in ms, raw = what a Python user
+    pays, and per frame k the (p0, p1, status) of the points tracked from k.
     """
     cv2.setNumThreads(1)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     imgs = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
-    fair, raw = [], []
+    fair, raw, tracks = [], [], {}
     prev = None
     pts = np.zeros((0, 1, 2), np.float32)
     clock = time.perf_counter
@@ -141,6 +168,7 @@ def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
             a = clock()
             nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=(win, win), maxLevel=levels, criteria=crit)
             t_lk = clock() - a
+            tracks[k - 1] = (pts.reshape(-1, 2).copy(), nxt.reshape(-1, 2).copy(), st.ravel() == 1)
             h, w = img.shape
             good = (st.ravel() == 1) & (nxt[:, 0, 0] >= 0) & (nxt[:, 0, 1] >= 0) & (nxt[:, 0, 0] <= w - 1) & (nxt[:, 0, 1] <= h - 1)
             pts = nxt[good]
@@ -158,28 +186,73 @@ def opencv_seq(files, n=100, win=21, levels=3, min_dist=10):
             fair.append((t_lk - t_nd + t_det) * 1e3)
             raw.append((t_wd + t_lk + t_det) * 1e3)
         prev = img
-    return np.array(fair), np.array(raw)
+    return np.array(fair), np.array(raw), tracks
 
 
-def speed(binary, data, frames):
+def flowvel_seq(binary, d, extra):
+    js = os.path.join(d, "summary.json")
+    r = subprocess.run([binary, "track-seq", d, "--max-corners", "100", "--json", js] + extra,
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"flowvel failed: {r.stderr.strip()}")
+    arr = np.loadtxt(r.stdout.splitlines()[1:], delimiter=",", ndmin=2)
+    tracks = {}
+    for k in np.unique(arr[:, 0]).astype(int):
+        a = arr[arr[:, 0] == k]
+        tracks[k] = (a[:, 2:4], a[:, 4:6], a[:, 6] == 1)
+    return json.load(open(js)), tracks
+
+
+def sequence_epe(tracks, cx, cy, w=640, h=480):
+    """Median endpoint error of every track against the rendered motion, and the tracked share
+    (points whose true position stays 12 px inside the frame)."""
+    errs, n, ok = [], 0, 0
+    for k, (p0, p1, st) in tracks.items():
+        truth = true_next(k, p0, cx, cy)
+        inside = (truth[:, 0] >= 12) & (truth[:, 0] <= w - 13) & (truth[:, 1] >= 12) & (truth[:, 1] <= h - 13)
+        n += int(inside.sum())
+        ok += int((inside & st).sum())
+        errs.append(np.hypot(*(p1 - truth)[inside & st].T))
+    e = np.concatenate(errs)
+    return {"median_epe": float(np.median(e)), "p99_epe": float(np.percentile(e, 99)), "tracked": ok / max(n, 1)}
+
+
+def speed(binary, data, frames, rounds):
     with tempfile.TemporaryDirectory() as d:
-        render_sequence(data, d, frames)
-        files = sorted(os.path.join(d, f) for f in os.listdir(d))
-        ocv, ocv_raw = opencv_seq(files)
-        js = os.path.join(d, "summary.json")
-        r = subprocess.run([binary, "track-seq", d, "--max-corners", "100", "--json", js], capture_output=True, text=True)
-        if r.returncode != 0:
-            sys.exit(f"flowvel failed: {r.stderr.strip()}")
-        ours = json.load(open(js))
-    ratio = ours["time_ms"]["total"]["median"] / float(np.median(ocv))
-    print(f"640x480, {frames} frames, 100 features, one core ({os.uname().machine}, {cpu_name()}):")
-    print(f"  OpenCV {cv2.__version__}: median {np.median(ocv):.3f} ms/frame (pyramid once per frame), p90 {np.percentile(ocv, 90):.3f}, max {ocv.max():.3f};"
-          f" as called from Python {np.median(ocv_raw):.3f}")
-    t = ours["time_ms"]
-    print(f"  flowvel: median {t['total']['median']:.3f} ms/frame (pyramid {t['pyramid']['median']:.3f}, track {t['track']['median']:.3f}, "
-          f"detect {t['detect']['median']:.3f}), p90 {t['total']['p90']:.3f}, max {t['total']['max']:.3f}")
-    print(f"  ratio flowvel / OpenCV (median): {ratio:.3f}")
-    return ratio <= 0.5, {"opencv_median_ms": float(np.median(ocv)), "opencv_python_median_ms": float(np.median(ocv_raw)), "flowvel": t, "ratio": ratio}
+        cx, cy = render_sequence(data, d, frames)
+        files = sorted(os.path.join(d, f) for f in os.listdir(d) if f.endswith(".png"))
+        rows = []
+        for r in range(rounds):
+            ocv, ocv_raw, ocv_tracks = opencv_seq(files)
+            ours, our_tracks = flowvel_seq(binary, d, [])
+            plain, plain_tracks = flowvel_seq(binary, d, ["--no-predict"])
+            rows.append((float(np.median(ocv)), float(np.median(ocv_raw)), ours["time_ms"], plain["time_ms"]))
+            print(f"  round {r + 1}/{rounds}: OpenCV {rows[-1][0]:.3f} ms, flowvel {ours['time_ms']['total']['median']:.3f} ms"
+                  f" (no prediction {plain['time_ms']['total']['median']:.3f} ms)", flush=True)
+        acc = {name: sequence_epe(t, cx, cy) for name, t in
+               [("opencv", ocv_tracks), ("flowvel", our_tracks), ("flowvel_no_predict", plain_tracks)]}
+    ratio = float(np.median([o["total"]["median"] / c for c, _, o, _ in rows]))
+    ratio_plain = float(np.median([p["total"]["median"] / c for c, _, _, p in rows]))
+    c_med = float(np.median([c for c, _, _, _ in rows]))
+    print(f"640x480, {frames} frames, 100 features, one core ({os.uname().machine}, {cpu_name()}), median of {rounds} rounds:")
+    print(f"  OpenCV {cv2.__version__}: median {c_med:.3f} ms/frame (pyramid once per frame, every level);"
+          f" as called from Python {np.median([r for _, r, _, _ in rows]):.3f}")
+    for label, t in [("flowvel (as the loop tracks)", rows[-1][2]), ("flowvel --no-predict", rows[-1][3])]:
+        print(f"  {label}, last round: median {t['total']['median']:.3f} ms/frame (pyramid {t['pyramid']['median']:.3f},"
+              f" track {t['track']['median']:.3f}, detect {t['detect']['median']:.3f}), p90 {t['total']['p90']:.3f},"
+              f" max {t['total']['max']:.3f}")
+    print(f"  ratio flowvel / OpenCV (median): {ratio:.3f} as the loop tracks, {ratio_plain:.3f} with OpenCV's workload")
+    print("  sequence accuracy against the rendered motion (each tracker at its own corners):")
+    for name, a in acc.items():
+        print(f"    {name}: median EPE {a['median_epe']:.4f} px, p99 {a['p99_epe']:.3f}, tracked {a['tracked']:.3f}")
+    # The prediction may cost time only, not accuracy: it must match the full search.
+    same = acc["flowvel"]["median_epe"] <= 1.05 * acc["flowvel_no_predict"]["median_epe"] and \
+        acc["flowvel"]["tracked"] >= acc["flowvel_no_predict"]["tracked"] - 0.005
+    if not same:
+        print("  the prediction changed the accuracy")
+    good = ratio <= 0.5 and same
+    return good, {"opencv_median_ms": c_med, "ratio": ratio, "ratio_no_predict": ratio_plain, "rounds": rows,
+                  "sequence_accuracy": acc}
 
 
 def cpu_name():
@@ -198,6 +271,7 @@ def main():
     ap.add_argument("--flowvel", default=os.path.join(ROOT, "target", "release", "flowvel"))
     ap.add_argument("--data", default=os.path.join(ROOT, "..", "shared", "data"))
     ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", help="write the figures here")
     a = ap.parse_args()
     if not os.path.exists(a.flowvel):
@@ -207,7 +281,7 @@ def main():
         good, report["accuracy"] = accuracy(a.flowvel, a.data)
         ok &= good
     if a.what in ("speed", "all"):
-        good, report["speed"] = speed(a.flowvel, a.data, a.frames)
+        good, report["speed"] = speed(a.flowvel, a.data, a.frames, a.rounds)
         ok &= good
     if a.json:
         json.dump(report, open(a.json, "w"), indent=2)

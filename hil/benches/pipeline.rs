@@ -54,6 +54,39 @@ fn pipeline(c: &mut Criterion) {
     let mut p = flowvel_vision::pyramid::Pyramid::new(640, 480, 3).unwrap();
     g.bench_function("reference_pyramid_640x480", |b| b.iter(|| p.build(&img.view()).unwrap()));
     g.finish();
+
+    // The bar is a median per frame (criterion reports means over batches,
+    // which the top-up frames dominate): 600 frames, each next to one
+    // reference pyramid build, so the ratio holds on a noisy machine.
+    hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
+    let (mut frames, mut refs) = (Vec::new(), Vec::new());
+    while frames.len() < 600 {
+        let now = hil.clock.now_us();
+        hil.autopilot.run_until(now);
+        hil.camera.run_until(now);
+        let t = Instant::now();
+        let out = hil.runtime.step(&mut hil.camera);
+        let dt = t.elapsed();
+        if out.is_some() && now > 3_000_000 {
+            frames.push(dt.as_secs_f64() * 1e3);
+            let t = Instant::now();
+            p.build(&img.view()).unwrap();
+            refs.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        hil.autopilot.read_incoming(now);
+        hil.clock.advance(1000);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (m, r) = (median(&mut frames), median(&mut refs));
+    let p90 = frames[frames.len() * 9 / 10];
+    println!(
+        "pipeline per frame over 600 frames of the square flight: median {m:.3} ms, p90 {p90:.3} ms \
+         (bar 1.5 ms); reference pyramid build median {r:.3} ms; ratio {:.2}",
+        m / r
+    );
 }
 
 criterion_group!(benches, pipeline);
