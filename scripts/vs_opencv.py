@@ -91,6 +91,11 @@ def accuracy(binary, data):
                                        "--points", pts, "--window", "21", "--levels", "3"] + extra)
             arr = np.loadtxt(out.splitlines()[1:], delimiter=",", ndmin=2)
             res[label] = epe_stats(arr[:, 0:2], arr[:, 2:4], arr[:, 4] == 1, gt)
+            if label == "flowvel":
+                # How far our endpoints are from OpenCV's, point by point (both tracked).
+                both = (arr[:, 4] == 1) & (st.ravel() == 1)
+                dd = np.hypot(*(arr[both, 2:4] - p1.reshape(-1, 2)[both]).T)
+                res["endpoint_vs_opencv"] = {"median": float(np.median(dd)), "p90": float(np.percentile(dd, 90))}
         os.unlink(pts)
         ours = res["flowvel"]
         res["pass"] = ours["median_epe"] <= ocv["median_epe"] and ours["tracked"] >= ocv["tracked"]
@@ -100,6 +105,8 @@ def accuracy(binary, data):
         for label in ["flowvel", "flowvel_prefilter"]:
             o = res[label]
             print(f"{'':12s} {label}: tracked {o['tracked']:.3f} median {o['median_epe']:.6f} p90 {o['p90_epe']:.3f} <1px {o['share_below_1px']:.3f}")
+        d2 = res["endpoint_vs_opencv"]
+        print(f"{'':12s} flowvel endpoints vs OpenCV's, per point: median {d2['median']:.5f} px, p90 {d2['p90']:.5f} px")
     return ok_all, rows
 
 
