@@ -258,6 +258,12 @@ impl Config {
         if q.levels > 5 {
             p.push(format!("pipeline.levels = {}: 0..5", q.levels));
         }
+        if q.predicted_levels > q.levels {
+            p.push(format!("pipeline.predicted_levels = {}: 0..levels ({})", q.predicted_levels, q.levels));
+        }
+        if !(0.25..=64.0).contains(&q.fallback_radius_px) {
+            p.push(format!("pipeline.fallback_radius_px = {}: 0.25..64 px", q.fallback_radius_px));
+        }
         if !(0.0..=1.0).contains(&q.topup_below) {
             p.push(format!("pipeline.topup_below = {}: 0..1", q.topup_below));
         }
