@@ -11,17 +11,26 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use flowvel_hil::{Hil, HilOptions, Scenario};
 use flowvel_msgs::Clock;
 
+/// One simulated millisecond: the devices, then the loop's step. Returns
+/// the time `Runtime::step` took when it processed a frame.
+fn tick(hil: &mut Hil) -> Option<Duration> {
+    let now = hil.clock.now_us();
+    hil.autopilot.run_until(now);
+    hil.camera.run_until(now);
+    let t = Instant::now();
+    let out = hil.runtime.step(&mut hil.camera);
+    let dt = t.elapsed();
+    hil.autopilot.read_incoming(now);
+    hil.clock.advance(1000);
+    out.map(|_| dt)
+}
+
 fn pipeline(c: &mut Criterion) {
     let s = Scenario::load("square").unwrap();
     let mut hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
     // Warm up into the first edge (2 m/s).
     while hil.clock.now_us() < 3_000_000 {
-        let now = hil.clock.now_us();
-        hil.autopilot.run_until(now);
-        hil.camera.run_until(now);
-        hil.runtime.step(&mut hil.camera);
-        hil.autopilot.read_incoming(now);
-        hil.clock.advance(1000);
+        tick(&mut hil);
     }
     let mut g = c.benchmark_group("pipeline");
     g.sample_size(20).measurement_time(Duration::from_secs(10));
@@ -34,18 +43,10 @@ fn pipeline(c: &mut Criterion) {
                     // Start the flight over rather than run out of plan.
                     hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
                 }
-                let now = hil.clock.now_us();
-                hil.autopilot.run_until(now);
-                hil.camera.run_until(now);
-                let t = Instant::now();
-                let out = hil.runtime.step(&mut hil.camera);
-                let dt = t.elapsed();
-                if out.is_some() {
+                if let Some(dt) = tick(&mut hil) {
                     spent += dt;
                     done += 1;
                 }
-                hil.autopilot.read_incoming(now);
-                hil.clock.advance(1000);
             }
             spent
         })
@@ -61,20 +62,13 @@ fn pipeline(c: &mut Criterion) {
     hil = Hil::build(&s, &HilOptions { duration_s: Some(1e6), ..Default::default() }).unwrap();
     let (mut frames, mut refs) = (Vec::new(), Vec::new());
     while frames.len() < 600 {
-        let now = hil.clock.now_us();
-        hil.autopilot.run_until(now);
-        hil.camera.run_until(now);
-        let t = Instant::now();
-        let out = hil.runtime.step(&mut hil.camera);
-        let dt = t.elapsed();
-        if out.is_some() && now > 3_000_000 {
+        let warm = hil.clock.now_us() > 3_000_000;
+        if let Some(dt) = tick(&mut hil).filter(|_| warm) {
             frames.push(dt.as_secs_f64() * 1e3);
             let t = Instant::now();
             p.build(&img.view()).unwrap();
             refs.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        hil.autopilot.read_incoming(now);
-        hil.clock.advance(1000);
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
