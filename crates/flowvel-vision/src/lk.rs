@@ -40,6 +40,21 @@ pub struct LkParams {
     /// (the same precision in full-resolution pixels) instead of OpenCV's
     /// `epsilon` at every level; the finest level is unchanged.
     pub coarse_epsilon_scaling: bool,
+    /// Standard deviation, pixels, of a Gaussian weight on the window at the
+    /// finest level ([3.7]/[3.9] with per-pixel weights). A window spans
+    /// flow that varies (depth edges, rotation, perspective); weighting its
+    /// centre measures the flow at the point rather than a gradient-weighted
+    /// average over 21x21 pixels. `None`: a quarter of the window (the
+    /// default); `Some(0.0)`: uniform, OpenCV's model. Coarse levels stay
+    /// uniform: they only need the basin, and the full window keeps it wide.
+    pub window_sigma: Option<f32>,
+}
+
+impl LkParams {
+    /// The finest level's Gaussian sigma in pixels; 0 means uniform.
+    pub fn sigma(&self) -> f32 {
+        self.window_sigma.unwrap_or(self.window as f32 / 4.0)
+    }
 }
 
 impl Default for LkParams {
@@ -53,6 +68,7 @@ impl Default for LkParams {
             forward_backward: None,
             gain: false,
             coarse_epsilon_scaling: true,
+            window_sigma: None,
         }
     }
 }
@@ -101,6 +117,10 @@ pub struct Tracker {
     back: Vec<[f32; 2]>,
     back_status: Vec<LkStatus>,
     back_err: Vec<f32>,
+    /// Finest-level window weights, rows `stride` apart (zero padding), and
+    /// their sum; empty for a uniform window.
+    weight: Vec<f32>,
+    weight_sum: f32,
 }
 
 /// Bilinear weights of a sub-pixel offset.
@@ -424,6 +444,9 @@ fn bilerp_block(src: &[f32], pitch: usize, f: [f32; 2], win: usize, stride: usiz
 fn gram<const S: usize>(tx: &[f32], ty: &[f32], rows: usize) -> [f32; 3] {
     let (mut l11, mut l12, mut l22) = ([0f32; S], [0f32; S], [0f32; S]);
     for (gx, gy) in tx.chunks_exact(S).zip(ty.chunks_exact(S)).take(rows) {
+        let (Ok(gx), Ok(gy)) = (<&[f32; S]>::try_from(gx), <&[f32; S]>::try_from(gy)) else {
+            continue;
+        };
         for k in 0..S {
             l11[k] += gx[k] * gx[k];
             l12[k] += gx[k] * gy[k];
@@ -431,6 +454,59 @@ fn gram<const S: usize>(tx: &[f32], ty: &[f32], rows: usize) -> [f32; 3] {
         }
     }
     [l11.iter().sum(), l12.iter().sum(), l22.iter().sum()]
+}
+
+/// Separable Gaussian weights of a `win x win` window centred on its middle
+/// pixel, rows `stride` apart, zero in the padding columns.
+fn gaussian_window(win: usize, stride: usize, sigma: f32) -> Vec<f32> {
+    let c = (win / 2) as f32;
+    let g: Vec<f32> = (0..win).map(|i| (-((i as f32 - c).powi(2)) / (2.0 * sigma * sigma)).exp()).collect();
+    let mut w = vec![0.0; win * stride];
+    for (r, row) in w.chunks_exact_mut(stride).enumerate() {
+        for (j, v) in row[..win].iter_mut().enumerate() {
+            *v = g[r] * g[j];
+        }
+    }
+    w
+}
+
+/// The weighted G = sum w (gx^2, gx gy, gy^2) ([3.7] with weights), and
+/// the gradients multiplied by the weights in place, so that the Newton
+/// right-hand side becomes sum w e grad without a change to its kernel.
+#[inline(always)]
+fn gram_weighted<const S: usize>(tx: &mut [f32], ty: &mut [f32], wt: &[f32], rows: usize) -> [f32; 3] {
+    let (mut l11, mut l12, mut l22) = ([0f32; S], [0f32; S], [0f32; S]);
+    for ((gx, gy), w) in tx.chunks_exact_mut(S).zip(ty.chunks_exact_mut(S)).zip(wt.chunks_exact(S)).take(rows) {
+        // Fixed-length rows: no bounds checks, so the loop vectorises.
+        let (Ok(gx), Ok(gy), Ok(w)) =
+            (<&mut [f32; S]>::try_from(gx), <&mut [f32; S]>::try_from(gy), <&[f32; S]>::try_from(w))
+        else {
+            continue;
+        };
+        for k in 0..S {
+            let (wx, wy) = (w[k] * gx[k], w[k] * gy[k]);
+            l11[k] += wx * gx[k];
+            l12[k] += wx * gy[k];
+            l22[k] += wy * gy[k];
+            gx[k] = wx;
+            gy[k] = wy;
+        }
+    }
+    [l11.iter().sum(), l12.iter().sum(), l22.iter().sum()]
+}
+
+/// General-stride path of [`gram_weighted`].
+fn weigh(tx: &mut [f32], ty: &mut [f32], wt: &[f32]) -> [f32; 3] {
+    let mut g = [0f32; 3];
+    for ((gx, gy), w) in tx.iter_mut().zip(ty.iter_mut()).zip(wt) {
+        let (wx, wy) = (w * *gx, w * *gy);
+        g[0] += wx * *gx;
+        g[1] += wx * *gy;
+        g[2] += wy * *gy;
+        *gx = wx;
+        *gy = wy;
+    }
+    g
 }
 
 /// Fast path of [`newton_rhs`]; `wy` carries the gain.
@@ -581,8 +657,17 @@ impl Tracker {
         if params.max_iterations == 0 || params.epsilon.is_nan() || params.epsilon < 0.0 {
             return Err(VisionError::BadParameter("LK iterations and epsilon"));
         }
-        let n = params.window * params.window.next_multiple_of(LANES);
+        let sigma = params.sigma();
+        if !(sigma.is_finite() && sigma >= 0.0) {
+            return Err(VisionError::BadParameter("LK window sigma must be finite and not negative"));
+        }
+        let stride = params.window.next_multiple_of(LANES);
+        let n = params.window * stride;
+        let weight = if sigma > 0.0 { gaussian_window(params.window, stride, sigma) } else { Vec::new() };
+        let weight_sum = weight.iter().sum();
         Ok(Self {
+            weight,
+            weight_sum,
             params,
             ti: vec![0.0; n],
             tx: vec![0.0; n],
@@ -694,104 +779,140 @@ impl Tracker {
         while top > 0 && (prev.level(top).width <= self.params.window || prev.level(top).height <= self.params.window) {
             top -= 1;
         }
+        // Flow carried down the levels, in level-0 pixels.
+        let mut flow = [guess[0] - p0[0], guess[1] - p0[1]];
+        for level in (1..=top).rev() {
+            // A coarse level that fails says nothing: keep the flow from above.
+            if let Solve::Done { q, status: s, .. } =
+                self.solve_level(prev.level(level), next.level(level), p0, flow, level, false)
+            {
+                if s != LkStatus::OutOfImage {
+                    let scale = 1.0 / (1u32 << level) as f32;
+                    flow = [q[0] / scale - p0[0], q[1] / scale - p0[1]];
+                }
+            }
+        }
+        let (l0p, l0n) = (prev.level(0), next.level(0));
+        let mut out = self.solve_level(l0p, l0n, p0, flow, 0, !self.weight.is_empty());
+        if !self.weight.is_empty() && !matches!(out, Solve::Done { status: LkStatus::Tracked, .. }) {
+            // The weighted window failed (its centre ran off the image, too
+            // little texture near the point, no convergence): the uniform
+            // window, which sees more of the image, decides.
+            out = self.solve_level(l0p, l0n, p0, flow, 0, false);
+        }
+        match out {
+            Solve::Skip(status) => ([p0[0] + flow[0], p0[1] + flow[1]], status, 0.0),
+            Solve::Done { q, status: LkStatus::OutOfImage, .. } => (q, LkStatus::OutOfImage, 0.0),
+            Solve::Done { q, status, gain } => {
+                let half = (self.params.window / 2) as f32;
+                let (win, stride) = (self.params.window, self.params.window.next_multiple_of(LANES));
+                let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
+                let nf = [q[0] - half - qx0, q[1] - half - qy0];
+                let nimg = Plane::new(&l0n.img, l0n);
+                let err = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, gain).1;
+                (q, status, err)
+            }
+        }
+    }
+
+    /// Newton iterations on one level from the flow `flow` (level-0 pixels)
+    /// of the point `p0` (level-0 pixels); the result in this level's pixels.
+    fn solve_level(
+        &mut self,
+        lp: &Level,
+        ln: &Level,
+        p0: [f32; 2],
+        flow: [f32; 2],
+        level: usize,
+        weighted: bool,
+    ) -> Solve {
         let half = (self.params.window / 2) as f32;
         let win = self.params.window;
         let stride = win.next_multiple_of(LANES);
-        let area = (win * win) as f32;
-        // Flow carried down the levels, in level-0 pixels.
-        let mut flow = [guess[0] - p0[0], guess[1] - p0[1]];
-        let mut status = LkStatus::Tracked;
-        let mut err = 0.0;
-        for level in (0..=top).rev() {
-            let scale = 1.0 / (1u32 << level) as f32;
-            let (lp, ln): (&Level, &Level) = (prev.level(level), next.level(level));
-            let (w, h) = (lp.width, lp.height);
-            let pp = [p0[0] * scale, p0[1] * scale];
-            let mut q = [pp[0] + flow[0] * scale, pp[1] + flow[1] * scale];
-            let (px0, py0) = ((pp[0] - half).floor(), (pp[1] - half).floor());
-            if px0 < -(win as f32) || px0 >= w as f32 || py0 < -(win as f32) || py0 >= h as f32 {
-                if level == 0 {
-                    return ([q[0], q[1]], LkStatus::OutOfImage, 0.0);
-                }
-                continue;
-            }
-            let tf = [pp[0] - half - px0, pp[1] - half - py0];
-            let (ix0, iy0) = (px0 as isize, py0 as isize);
-            let pimg = Plane::new(&lp.img, lp);
-            let nimg = Plane::new(&ln.img, ln);
-            self.template(&pimg, ix0, iy0, tf, win, stride);
-            let [a11, a12, a22] = with_stride!(stride, gram(&self.tx, &self.ty, win)).unwrap_or_else(|| {
+        let scale = 1.0 / (1u32 << level) as f32;
+        let (w, h) = (lp.width, lp.height);
+        let pp = [p0[0] * scale, p0[1] * scale];
+        let mut q = [pp[0] + flow[0] * scale, pp[1] + flow[1] * scale];
+        let (px0, py0) = ((pp[0] - half).floor(), (pp[1] - half).floor());
+        if px0 < -(win as f32) || px0 >= w as f32 || py0 < -(win as f32) || py0 >= h as f32 {
+            return Solve::Skip(LkStatus::OutOfImage);
+        }
+        let tf = [pp[0] - half - px0, pp[1] - half - py0];
+        let pimg = Plane::new(&lp.img, lp);
+        let nimg = Plane::new(&ln.img, ln);
+        self.template(&pimg, px0 as isize, py0 as isize, tf, win, stride);
+        let [a11, a12, a22] = if weighted {
+            // G = sum w grad grad^T; the gradients keep the weight for b.
+            let (tx, ty, wt) = (&mut self.tx[..], &mut self.ty[..], &self.weight[..]);
+            with_stride!(stride, gram_weighted(tx, ty, wt, win)).unwrap_or_else(|| weigh(tx, ty, wt))
+        } else {
+            with_stride!(stride, gram(&self.tx, &self.ty, win)).unwrap_or_else(|| {
                 let g = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(u, v)| u * v).sum::<f32>();
                 [g(&self.tx, &self.tx), g(&self.tx, &self.ty), g(&self.ty, &self.ty)]
-            });
-            let det = a11 * a22 - a12 * a12;
-            // OpenCV's normalisation: G of Scharr (32x) gradients scaled by 2^-20,
-            // i.e. our unit-gradient G / 1024, per window pixel.
-            let min_eig = (a22 + a11 - ((a11 - a22).powi(2) + 4.0 * a12 * a12).sqrt()) / (2.0 * area * 1024.0);
-            if min_eig < self.params.min_eigen || det < f32::EPSILON {
-                if level == 0 {
-                    return ([q[0], q[1]], LkStatus::SmallEigen, 0.0);
-                }
-                continue;
-            }
-            let inv = 1.0 / det;
-            let mean_i: f32 = if self.params.gain { self.ti.iter().sum::<f32>() / area } else { 0.0 };
-            let mut gain = 1.0f32;
-            let mut prev_delta = [0f32; 2];
-            // Coarse levels only hand a start to the next one: epsilon in
-            // level-0 pixels (eps 2^level here); level 0 keeps the full epsilon.
-            let eps_level = if self.params.coarse_epsilon_scaling {
-                self.params.epsilon * (1u32 << level) as f32
-            } else {
-                self.params.epsilon
-            };
-            status = LkStatus::NotConverged;
-            for it in 0..self.params.max_iterations {
-                let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
-                if qx0 < -(win as f32) || qx0 >= w as f32 || qy0 < -(win as f32) || qy0 >= h as f32 {
-                    if level == 0 {
-                        return ([q[0], q[1]], LkStatus::OutOfImage, 0.0);
-                    }
-                    status = LkStatus::OutOfImage;
-                    break;
-                }
-                let nf = [q[0] - half - qx0, q[1] - half - qy0];
-                if self.params.gain {
-                    // Photometric model J' = gain J, gain from the window means.
-                    let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, 1.0);
-                    if mean_j > 1.0 {
-                        gain = (mean_i / mean_j).clamp(0.5, 2.0);
-                    }
-                }
-                let [bx, by] =
-                    newton_rhs(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, &self.tx, &self.ty, gain);
-                let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
-                q = [q[0] + d[0], q[1] + d[1]];
-                if d[0] * d[0] + d[1] * d[1] <= eps_level * eps_level {
-                    status = LkStatus::Tracked;
-                    break;
-                }
-                if it > 0 && (d[0] + prev_delta[0]).abs() < 0.01 && (d[1] + prev_delta[1]).abs() < 0.01 {
-                    // Oscillating between two positions: settle in the middle.
-                    q = [q[0] - 0.5 * d[0], q[1] - 0.5 * d[1]];
-                    status = LkStatus::Tracked;
-                    break;
-                }
-                prev_delta = d;
-            }
-            if level > 0 && status == LkStatus::OutOfImage {
-                // A coarse level that ran off the image says nothing: keep the flow from above.
-                continue;
-            }
-            flow = [(q[0] - pp[0]) / scale, (q[1] - pp[1]) / scale];
-            if level == 0 {
-                let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
-                let nf = [q[0] - half - qx0, q[1] - half - qy0];
-                err = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, gain).1;
-            }
+            })
+        };
+        // Per window pixel; with weights, their sum stands for the pixel count.
+        let area = if weighted { self.weight_sum } else { (win * win) as f32 };
+        let det = a11 * a22 - a12 * a12;
+        // OpenCV's normalisation: G of Scharr (32x) gradients scaled by 2^-20,
+        // i.e. our unit-gradient G / 1024, per window pixel.
+        let min_eig = (a22 + a11 - ((a11 - a22).powi(2) + 4.0 * a12 * a12).sqrt()) / (2.0 * area * 1024.0);
+        if min_eig < self.params.min_eigen || det < f32::EPSILON {
+            return Solve::Skip(LkStatus::SmallEigen);
         }
-        ([p0[0] + flow[0], p0[1] + flow[1]], status, err)
+        let inv = 1.0 / det;
+        let mean_i: f32 = if self.params.gain { self.ti.iter().sum::<f32>() / (win * win) as f32 } else { 0.0 };
+        let mut gain = 1.0f32;
+        let mut prev_delta = [0f32; 2];
+        // Coarse levels only hand a start to the next one: epsilon in
+        // level-0 pixels (eps 2^level here); level 0 keeps the full epsilon.
+        let eps_level = if self.params.coarse_epsilon_scaling {
+            self.params.epsilon * (1u32 << level) as f32
+        } else {
+            self.params.epsilon
+        };
+        let mut status = LkStatus::NotConverged;
+        for it in 0..self.params.max_iterations {
+            let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
+            if qx0 < -(win as f32) || qx0 >= w as f32 || qy0 < -(win as f32) || qy0 >= h as f32 {
+                status = LkStatus::OutOfImage;
+                break;
+            }
+            let nf = [q[0] - half - qx0, q[1] - half - qy0];
+            if self.params.gain {
+                // Photometric model J' = gain J, gain from the window means.
+                let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, 1.0);
+                if mean_j > 1.0 {
+                    gain = (mean_i / mean_j).clamp(0.5, 2.0);
+                }
+            }
+            let [bx, by] =
+                newton_rhs(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, &self.tx, &self.ty, gain);
+            let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
+            q = [q[0] + d[0], q[1] + d[1]];
+            if d[0] * d[0] + d[1] * d[1] <= eps_level * eps_level {
+                status = LkStatus::Tracked;
+                break;
+            }
+            if it > 0 && (d[0] + prev_delta[0]).abs() < 0.01 && (d[1] + prev_delta[1]).abs() < 0.01 {
+                // Oscillating between two positions: settle in the middle.
+                q = [q[0] - 0.5 * d[0], q[1] - 0.5 * d[1]];
+                status = LkStatus::Tracked;
+                break;
+            }
+            prev_delta = d;
+        }
+        Solve::Done { q, status, gain }
     }
+}
+
+/// Outcome of [`Tracker::solve_level`].
+enum Solve {
+    /// The level could not be used (template off the image, too little texture).
+    Skip(LkStatus),
+    /// Iterated: the position in the level's pixels (at level 0 the image's),
+    /// why it stopped, and the gain in use.
+    Done { q: [f32; 2], status: LkStatus, gain: f32 },
 }
 
 #[cfg(test)]
@@ -820,40 +941,100 @@ mod tests {
         let (w, h) = (120, 100);
         let a = wave(w, h, 0.0, 0.0);
         let b = wave(w, h, 1.37, -0.62);
-        let params = LkParams { max_level: 0, ..LkParams::default() };
-        let mut t = Tracker::new(params, 16).unwrap();
         let (mut pa, mut pb) = (Pyramid::new(w, h, 0).unwrap(), Pyramid::new(w, h, 0).unwrap());
         pa.build(&a.view()).unwrap();
         pb.build(&b.view()).unwrap();
         let pts = [[60.0f32, 50.0], [40.3, 33.7], [80.5, 61.25]];
-        let mut next = pts;
-        let mut st = [LkStatus::Tracked; 3];
-        let mut err = [0f32; 3];
-        t.track(&pa, &pb, &pts, &mut next, &mut st, &mut err).unwrap();
-        for (i, p) in pts.iter().enumerate() {
-            assert_eq!(st[i], LkStatus::Tracked);
-            let want = reference::lk_single_level(
-                &a,
-                &b,
-                (f64::from(p[0]), f64::from(p[1])),
-                (f64::from(p[0]), f64::from(p[1])),
-                10,
-                30,
-                0.01,
-            )
-            .unwrap();
-            // Scharr vs central-difference templates differ slightly; both must find the shift.
-            assert!(
-                (f64::from(next[i][0]) - want.0).abs() < 0.03 && (f64::from(next[i][1]) - want.1).abs() < 0.03,
-                "{:?} vs {want:?}",
-                next[i]
-            );
-            assert!(
-                (next[i][0] - p[0] - 1.37).abs() < 0.03 && (next[i][1] - p[1] + 0.62).abs() < 0.03,
-                "{:?}",
-                next[i]
-            );
+        // Uniform (OpenCV's) and Gaussian-weighted windows, each against the
+        // reference with the same weights.
+        for sigma in [0.0f32, 5.25, 3.0] {
+            let params = LkParams { max_level: 0, window_sigma: Some(sigma), ..LkParams::default() };
+            let mut t = Tracker::new(params, 16).unwrap();
+            let mut next = pts;
+            let mut st = [LkStatus::Tracked; 3];
+            let mut err = [0f32; 3];
+            t.track(&pa, &pb, &pts, &mut next, &mut st, &mut err).unwrap();
+            for (i, p) in pts.iter().enumerate() {
+                assert_eq!(st[i], LkStatus::Tracked);
+                let (x, y) = (f64::from(p[0]), f64::from(p[1]));
+                let want = reference::lk_single_level(&a, &b, (x, y), (x, y), 10, 30, 0.01, f64::from(sigma)).unwrap();
+                // Scharr vs central-difference templates differ slightly; both must find the shift.
+                assert!(
+                    (f64::from(next[i][0]) - want.0).abs() < 0.03 && (f64::from(next[i][1]) - want.1).abs() < 0.03,
+                    "sigma {sigma}: {:?} vs {want:?}",
+                    next[i]
+                );
+                assert!(
+                    (next[i][0] - p[0] - 1.37).abs() < 0.03 && (next[i][1] - p[1] + 0.62).abs() < 0.03,
+                    "sigma {sigma}: {:?}",
+                    next[i]
+                );
+            }
         }
+    }
+
+    /// Where the flow varies across the window, the weighted window measures
+    /// the point's own flow: texture only left of the point, the image
+    /// stretched horizontally about x = 0 (flow grows with x). The uniform
+    /// window reports the flow of the textured pixels' centre, left of the
+    /// point; the weighted one is nearer the truth. A point whose weighted
+    /// solve fails (its window centre runs off the image) keeps the uniform
+    /// result instead of being lost.
+    #[test]
+    fn weighted_window_measures_the_flow_at_the_point() {
+        let (w, h) = (160, 80);
+        let stretch = 1.04f64;
+        let tex = |x: f64, y: f64| {
+            let v = 128.0 + 50.0 * (0.31 * x + 0.17 * y).sin() + 40.0 * (0.23 * y - 0.41 * x).cos();
+            if x < 100.0 {
+                v
+            } else {
+                128.0
+            }
+        };
+        let a = GrayImage::from_fn(w, h, |x, y| tex(x as f64, y as f64).round() as u8);
+        let b = GrayImage::from_fn(w, h, |x, y| tex(x as f64 / stretch, y as f64).round() as u8);
+        let (mut pa, mut pb) = (Pyramid::new(w, h, 0).unwrap(), Pyramid::new(w, h, 0).unwrap());
+        pa.build(&a.view()).unwrap();
+        pb.build(&b.view()).unwrap();
+        let p = [[99.0f32, 40.0]];
+        let truth = 99.0 * stretch as f32;
+        let mut errs = Vec::new();
+        for sigma in [0.0f32, 5.25] {
+            let params = LkParams { max_level: 0, window_sigma: Some(sigma), ..LkParams::default() };
+            let mut t = Tracker::new(params, 1).unwrap();
+            let (mut next, mut st, mut err) = (p, [LkStatus::Tracked], [0f32]);
+            t.track(&pa, &pb, &p, &mut next, &mut st, &mut err).unwrap();
+            assert!(st[0].is_tracked(), "sigma {sigma}: {:?}", st[0]);
+            errs.push((next[0][0] - truth).abs());
+        }
+        // Measured: uniform 0.142 px, weighted 0.089 px off.
+        assert!(errs[1] < 0.75 * errs[0] && errs[0] > 0.1, "uniform {} px, weighted {} px off", errs[0], errs[1]);
+
+        // A flat disc of radius 6 px around the point, texture outside: a
+        // narrow weight (sigma 1 px) sees no gradient (G too small), so the
+        // uniform window, which sees the texture, decides and the point is
+        // tracked.
+        let ring = |x: f64, y: f64| {
+            let r = (x - 80.0).hypot(y - 40.0);
+            128.0 + if r > 6.0 { 50.0 * (0.31 * x + 0.17 * y).sin() + 40.0 * (0.23 * y - 0.41 * x).cos() } else { 0.0 }
+        };
+        let a = GrayImage::from_fn(w, h, |x, y| ring(x as f64, y as f64).round() as u8);
+        let b = GrayImage::from_fn(w, h, |x, y| ring(x as f64 - 0.6, y as f64 + 0.3).round() as u8);
+        pa.build(&a.view()).unwrap();
+        pb.build(&b.view()).unwrap();
+        let p = [[80.0f32, 40.0]];
+        let mut ends = Vec::new();
+        for sigma in [0.0f32, 1.0] {
+            let params = LkParams { max_level: 0, window_sigma: Some(sigma), ..LkParams::default() };
+            let mut t = Tracker::new(params, 1).unwrap();
+            let (mut next, mut st, mut err) = (p, [LkStatus::Tracked], [0f32]);
+            t.track(&pa, &pb, &p, &mut next, &mut st, &mut err).unwrap();
+            assert_eq!(st[0], LkStatus::Tracked, "sigma {sigma}");
+            ends.push(next[0]);
+        }
+        assert_eq!(ends[0], ends[1], "the weighted solve fell back to the uniform one");
+        assert!((ends[0][0] - 80.6).abs() < 0.05 && (ends[0][1] - 39.7).abs() < 0.05, "{:?}", ends[0]);
     }
 
     #[test]

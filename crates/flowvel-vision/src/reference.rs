@@ -96,8 +96,10 @@ pub fn bilinear(img: &[u8], w: usize, h: usize, x: f64, y: f64) -> f64 {
 }
 
 /// Single-level iterative Lucas-Kanade in f64 with central-difference
-/// gradients of the bilinear template: the plain form of [3.5]-[3.9].
+/// gradients of the bilinear template: the plain form of [3.5]-[3.9],
+/// each pixel weighted by a Gaussian of `sigma` px (0: uniform).
 /// Returns the new position or `None` when the system is singular.
+#[allow(clippy::too_many_arguments)]
 pub fn lk_single_level(
     prev: &GrayImage,
     next: &GrayImage,
@@ -106,6 +108,7 @@ pub fn lk_single_level(
     radius: usize,
     iters: usize,
     eps: f64,
+    sigma: f64,
 ) -> Option<(f64, f64)> {
     let (w, h) = (prev.width, prev.height);
     let r = radius as isize;
@@ -117,10 +120,11 @@ pub fn lk_single_level(
             let i = bilinear(&prev.data, w, h, x, y);
             let ix = 0.5 * (bilinear(&prev.data, w, h, x + 1.0, y) - bilinear(&prev.data, w, h, x - 1.0, y));
             let iy = 0.5 * (bilinear(&prev.data, w, h, x, y + 1.0) - bilinear(&prev.data, w, h, x, y - 1.0));
-            a += ix * ix;
-            b += ix * iy;
-            c += iy * iy;
-            tmpl.push((dx, dy, i, ix, iy));
+            let wt = if sigma > 0.0 { (-((dx * dx + dy * dy) as f64) / (2.0 * sigma * sigma)).exp() } else { 1.0 };
+            a += wt * ix * ix;
+            b += wt * ix * iy;
+            c += wt * iy * iy;
+            tmpl.push((dx, dy, i, wt * ix, wt * iy));
         }
     }
     let det = a * c - b * b;

@@ -46,13 +46,14 @@ fn track_pf(
     (next, st)
 }
 
-fn middlebury(name: &str, ref_median: f64) {
+/// Median EPE and tracked share of `params` on a Middlebury pair.
+fn middlebury_epe(name: &str, params: LkParams) -> (f64, f64) {
     let a = load(&format!("flow/{name}/frame10.png"));
     let b = load(&format!("flow/{name}/frame11.png"));
     let (w, _, gt) = read_flo(&format!("flow/{name}/flow10.flo"));
     let pts = corners(&a);
     assert!(pts.len() >= 300, "{name}: only {} corners", pts.len());
-    let (next, st) = track(&a, &b, &pts, LkParams::default());
+    let (next, st) = track(&a, &b, &pts, params);
     let mut epe = Vec::new();
     let mut tracked = 0;
     for ((p, q), s) in pts.iter().zip(&next).zip(&st) {
@@ -70,22 +71,35 @@ fn middlebury(name: &str, ref_median: f64) {
     let med = median(&mut epe);
     let below1 = epe.iter().filter(|e| **e < 1.0).count() as f64 / n as f64;
     eprintln!(
-        "{name}: {} corners, tracked {share:.3}, median EPE {med:.6} px, p90 {:.3}, <1px {below1:.3}",
+        "{name} (sigma {}): {} corners, tracked {share:.3}, median EPE {med:.6} px, p90 {:.3}, <1px {below1:.3}",
+        params.sigma(),
         pts.len(),
         epe[n * 9 / 10]
     );
-    assert!(share >= 0.995, "{name}: tracked share {share}");
-    assert!(med <= ref_median, "{name}: median EPE {med} above OpenCV's {ref_median}");
+    (med, share)
+}
+
+/// The default tracker against OpenCV 5.1's figures (data/README.md), and
+/// the uniform window (OpenCV's model) for comparison.
+fn middlebury(name: &str, opencv_median: f64) -> (f64, f64) {
+    let (med, share) = middlebury_epe(name, LkParams::default());
+    let (uniform, uniform_share) = middlebury_epe(name, LkParams { window_sigma: Some(0.0), ..LkParams::default() });
+    assert!(share >= 0.995 && share >= uniform_share, "{name}: tracked share {share} (uniform {uniform_share})");
+    assert!(med <= opencv_median, "{name}: median EPE {med} above OpenCV's {opencv_median}");
+    (med, uniform)
 }
 
 #[test]
 fn middlebury_rubberwhale() {
-    middlebury("RubberWhale", 0.043);
+    middlebury("RubberWhale", 0.042995);
 }
 
+/// Venus's flow varies inside a window (slanted planes, depth edges): the
+/// weighted window gains most here (measured 6 %).
 #[test]
 fn middlebury_venus() {
-    middlebury("Venus", 0.215);
+    let (weighted, uniform) = middlebury("Venus", 0.214779);
+    assert!(weighted <= 0.97 * uniform, "weighted {weighted} vs uniform {uniform}");
 }
 
 /// A camera frame of the Seneca road intersection: each pixel is the mean

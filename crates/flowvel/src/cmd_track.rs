@@ -38,6 +38,10 @@ pub struct FrontArgs {
     /// LK stopping step, pixels.
     #[arg(long, default_value_t = 0.01)]
     epsilon: f32,
+    /// Gaussian weight of the LK window at the finest level, sigma in pixels;
+    /// 0 for a uniform window (OpenCV's model). Default: a quarter of the window.
+    #[arg(long)]
+    sigma: Option<f32>,
     /// Smooth the base image by a 3x3 binomial before tracking (reduces pixel locking).
     #[arg(long)]
     prefilter: bool,
@@ -50,6 +54,7 @@ impl FrontArgs {
             max_level: self.levels,
             max_iterations: self.iterations,
             epsilon: self.epsilon,
+            window_sigma: self.sigma,
             ..LkParams::default()
         }
     }
@@ -72,6 +77,11 @@ impl FrontArgs {
         }
         if self.window < 3 || self.window % 2 == 0 {
             bail!("--window {} must be odd and at least 3", self.window);
+        }
+        if let Some(s) = self.sigma {
+            if !(s.is_finite() && (0.0..=self.window as f32).contains(&s)) {
+                bail!("--sigma {s} must be between 0 (uniform window) and the window ({})", self.window);
+            }
         }
         if !(self.min_distance >= 0.0 && self.epsilon >= 0.0) {
             bail!("--min-distance and --epsilon must not be negative");
