@@ -278,6 +278,9 @@ pub struct PipelineSection {
     /// Levels tracked first while the IMU prediction is fresh (points not
     /// converging near their prediction fall back to all levels).
     pub predicted_levels: usize,
+    /// Gaussian weight of the LK window at the finest level, sigma in px;
+    /// 0 for a uniform window, absent for a quarter of the window.
+    pub window_sigma_px: Option<f64>,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
 }
@@ -295,6 +298,7 @@ impl Default for PipelineSection {
             window: 21,
             levels: 3,
             predicted_levels: 1,
+            window_sigma_px: None,
             topup_below: 0.9,
         }
     }
@@ -368,6 +372,11 @@ impl Scenario {
         }
         if self.pipeline.window < 5 || self.pipeline.window % 2 == 0 || self.pipeline.levels > 5 {
             return Err(self.bad("pipeline.window/levels", "window odd >= 5, levels <= 5"));
+        }
+        if let Some(s) = self.pipeline.window_sigma_px {
+            if !(s.is_finite() && (0.0..=self.pipeline.window as f64).contains(&s)) {
+                return Err(self.bad("pipeline.window_sigma_px", "0 (uniform) up to the window"));
+            }
         }
         Ok(())
     }

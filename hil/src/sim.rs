@@ -144,7 +144,12 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
         sonar_mount: SonarMount::along_optical_axis(p.sonar_offset.into(), p.sonar_cone_deg.to_radians()),
         features: FeatureSetParams {
             max_features: p.max_features,
-            lk: LkParams { window: p.window, max_level: p.levels, ..LkParams::default() },
+            lk: LkParams {
+                window: p.window,
+                max_level: p.levels,
+                window_sigma: p.window_sigma_px.map(|s| s as f32),
+                ..LkParams::default()
+            },
             ..FeatureSetParams::default()
         },
         // 32 two-point hypotheses: with 60 % inliers a failure has odds 1e-6.

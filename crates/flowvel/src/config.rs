@@ -144,6 +144,10 @@ pub struct PipelineCfg {
     /// How near (pixels, times 2^predicted_levels) a point must converge to
     /// its prediction to skip the coarse levels.
     pub fallback_radius_px: f64,
+    /// Gaussian weight of the LK window at the finest level, sigma in px:
+    /// measures the flow at the point, not averaged over the window. 0 for
+    /// a uniform window (OpenCV's); absent for a quarter of the window.
+    pub window_sigma_px: Option<f64>,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
     /// Share of the frame interval after which top-up detection waits for a later frame.
@@ -165,6 +169,7 @@ impl Default for PipelineCfg {
             levels: 3,
             predicted_levels: 1,
             fallback_radius_px: 2.0,
+            window_sigma_px: None,
             topup_below: 0.9,
             detect_fraction: 0.6,
             imu_stale_ms: 100.0,
@@ -264,6 +269,11 @@ impl Config {
         if !(0.25..=64.0).contains(&q.fallback_radius_px) {
             p.push(format!("pipeline.fallback_radius_px = {}: 0.25..64 px", q.fallback_radius_px));
         }
+        if let Some(s) = q.window_sigma_px {
+            if !(s.is_finite() && (0.0..=q.window as f64).contains(&s)) {
+                p.push(format!("pipeline.window_sigma_px = {s}: 0 (uniform) up to the window ({})", q.window));
+            }
+        }
         if !(0.0..=1.0).contains(&q.topup_below) {
             p.push(format!("pipeline.topup_below = {}: 0..1", q.topup_below));
         }
@@ -327,7 +337,12 @@ impl Config {
             ),
             features: FeatureSetParams {
                 max_features: q.max_features,
-                lk: LkParams { window: q.window, max_level: q.levels, ..LkParams::default() },
+                lk: LkParams {
+                    window: q.window,
+                    max_level: q.levels,
+                    window_sigma: q.window_sigma_px.map(|s| s as f32),
+                    ..LkParams::default()
+                },
                 fallback_radius: q.fallback_radius_px as f32,
                 ..FeatureSetParams::default()
             },
