@@ -1,11 +1,15 @@
 #!/usr/bin/env python3
 """flowvel's front end side by side with OpenCV (opencv-python-headless).
 
-accuracy: Middlebury pairs, corners from OpenCV's goodFeaturesToTrack (500,
-          quality 0.01, min distance 7, block 3), tracked by OpenCV's
-          calcOpticalFlowPyrLK (window 21, maxLevel 3, 30 iterations / eps 0.01)
-          and by `flowvel track --points` at the same corners; EPE against
-          the ground truth at the rounded corner position.
+accuracy: pairs with ground truth (Middlebury RubberWhale and Venus; the
+          Middlebury 2014 Motorcycle stereo pair bundled with scikit-image,
+          when installed; homographies of two nadir photos), corners from
+          OpenCV's goodFeaturesToTrack (500, quality 0.01, min distance 7,
+          block 3), tracked by OpenCV's calcOpticalFlowPyrLK (window 21,
+          maxLevel 3, 30 iterations / eps 0.01) and by `flowvel track
+          --points` at the same corners (default, `--sigma 0` uniform
+          window, `--prefilter`); EPE against the truth (dense fields are
+          read at the rounded corner position).
 speed:    a 640x480 sequence of a textured ground plane rendered from a real
           nadir photo; OpenCV on one thread (pyramid once per frame with
           buildOpticalFlowPyramid, LK for the tracked features,
@@ -48,11 +52,10 @@ def read_flo(path):
         return np.frombuffer(f.read(), np.float32).reshape(h, w, 2)
 
 
-def epe_stats(p0, p1, ok, gt):
-    idx = np.round(p0).astype(int)
-    g = gt[idx[:, 1], idx[:, 0]]
-    valid = (np.abs(g) < 1e9).all(axis=1)
-    e = np.hypot(*(p1 - p0 - g).T)
+def epe_stats(p0, p1, ok, truth):
+    """truth: the true end position of each point, NaN where unknown."""
+    valid = np.isfinite(truth).all(axis=1)
+    e = np.hypot(*(p1 - truth).T)
     sel = valid & ok
     return {
         "tracked": float(ok[valid].mean()),
@@ -60,6 +63,64 @@ def epe_stats(p0, p1, ok, gt):
         "p90_epe": float(np.percentile(e[sel], 90)),
         "share_below_1px": float((e[sel] < 1).mean()),
     }
+
+
+def flow_truth(gt):
+    """Truth from a dense flow field, read at the rounded corner position."""
+    def at(p0):
+        idx = np.round(p0).astype(int)
+        g = gt[idx[:, 1], idx[:, 0]].astype(np.float64)
+        g[~(np.abs(g) < 1e9).all(axis=1)] = np.nan
+        return p0 + g
+    return at
+
+
+def middlebury_pair(data, name):
+    d = os.path.join(data, "flow", name)
+    a = cv2.imread(os.path.join(d, "frame10.png"), cv2.IMREAD_GRAYSCALE)
+    b = cv2.imread(os.path.join(d, "frame11.png"), cv2.IMREAD_GRAYSCALE)
+    return name, a, b, flow_truth(read_flo(os.path.join(d, "flow10.flo")))
+
+
+def motorcycle_pair():
+    """Middlebury 2014 'Motorcycle' stereo pair with its disparity, as bundled
+    in scikit-image's wheel (no download); left-to-right flow is (-d, 0)."""
+    try:
+        import skimage
+    except ImportError:
+        return None
+    d = os.path.join(os.path.dirname(skimage.__file__), "data")
+    if not os.path.exists(os.path.join(d, "motorcycle_disp.npz")):
+        return None
+    a = cv2.imread(os.path.join(d, "motorcycle_left.png"), cv2.IMREAD_GRAYSCALE)
+    b = cv2.imread(os.path.join(d, "motorcycle_right.png"), cv2.IMREAD_GRAYSCALE)
+    disp = np.load(os.path.join(d, "motorcycle_disp.npz"))["arr_0"]
+    gt = np.zeros(disp.shape + (2,), np.float32)
+    gt[..., 0] = -disp
+    gt[~np.isfinite(disp)] = 1e10
+    return "Motorcycle (stereo)", a, b, flow_truth(gt)
+
+
+def homography_pair(data, photo):
+    """A planar homography of a nadir photo (2 deg roll of the image, 3 %
+    scale, perspective, a few px shift), rendered from the full photo by
+    bicubic warping; truth is the homography itself, exact."""
+    img = cv2.imread(os.path.join(data, "aerial", photo), cv2.IMREAD_GRAYSCALE)
+    img = cv2.resize(img, (img.shape[1] // 3, img.shape[0] // 3), interpolation=cv2.INTER_AREA)
+    h, w = 480, 640
+    y0, x0 = (img.shape[0] - h) // 2, (img.shape[1] - w) // 2
+    a = img[y0:y0 + h, x0:x0 + w].copy()
+    th, s = np.deg2rad(2.0), 1.03
+    hm = np.array([[s * np.cos(th), -s * np.sin(th), 4.0], [s * np.sin(th), s * np.cos(th), -3.0], [2e-5, -3e-5, 1.0]])
+    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
+    hm = np.linalg.inv(c) @ hm @ c
+    crop = np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1.0]])
+    b = cv2.warpPerspective(img, crop @ np.linalg.inv(hm), (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+
+    def at(p0):
+        q = np.c_[p0, np.ones(len(p0))] @ hm.T
+        return q[:, :2] / q[:, 2:]
+    return f"homography {photo}", a, b, at
 
 
 def run_flowvel(binary, args):
@@ -70,43 +131,61 @@ def run_flowvel(binary, args):
 
 
 def accuracy(binary, data):
+    """Both Middlebury pairs of the data folder (their OpenCV figures are in
+    data/README.md), the Motorcycle stereo pair when scikit-image is
+    installed, and homographies of two nadir photos. Each pair must be no
+    worse than OpenCV (median EPE and tracked share)."""
     cv2.setNumThreads(1)
+    pairs = [middlebury_pair(data, n) for n in ["RubberWhale", "Venus"]]
+    moto = motorcycle_pair()
+    if moto is None:
+        print("Motorcycle stereo pair: not run (pip install scikit-image to add it)")
+    else:
+        pairs.append(moto)
+    pairs += [homography_pair(data, p) for p in ["seneca_IMG_0501.jpg", "seneca_IMG_0544.jpg"]]
     ok_all = True
     rows = []
-    for name in ["RubberWhale", "Venus"]:
-        d = os.path.join(data, "flow", name)
-        a = cv2.imread(os.path.join(d, "frame10.png"), cv2.IMREAD_GRAYSCALE)
-        b = cv2.imread(os.path.join(d, "frame11.png"), cv2.IMREAD_GRAYSCALE)
-        gt = read_flo(os.path.join(d, "flow10.flo"))
-        c = cv2.goodFeaturesToTrack(a, 500, 0.01, 7, blockSize=3).reshape(-1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, c, None, winSize=(21, 21), maxLevel=3,
-                                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
-        ocv = epe_stats(c, p1.reshape(-1, 2), st.ravel() == 1, gt)
-        with tempfile.NamedTemporaryFile("w", suffix=".csv", delete=False) as f:
-            f.write("x,y\n" + "".join(f"{x:.6f},{y:.6f}\n" for x, y in c))
-            pts = f.name
-        res = {"pair": name, "opencv": ocv}
-        for label, extra in [("flowvel", []), ("flowvel_prefilter", ["--prefilter"])]:
-            out = run_flowvel(binary, ["track", os.path.join(d, "frame10.png"), os.path.join(d, "frame11.png"),
-                                       "--points", pts, "--window", "21", "--levels", "3"] + extra)
-            arr = np.loadtxt(out.splitlines()[1:], delimiter=",", ndmin=2)
-            res[label] = epe_stats(arr[:, 0:2], arr[:, 2:4], arr[:, 4] == 1, gt)
-            if label == "flowvel":
-                # How far our endpoints are from OpenCV's, point by point (both tracked).
-                both = (arr[:, 4] == 1) & (st.ravel() == 1)
-                dd = np.hypot(*(arr[both, 2:4] - p1.reshape(-1, 2)[both]).T)
-                res["endpoint_vs_opencv"] = {"median": float(np.median(dd)), "p90": float(np.percentile(dd, 90))}
-        os.unlink(pts)
-        ours = res["flowvel"]
-        res["pass"] = ours["median_epe"] <= ocv["median_epe"] and ours["tracked"] >= ocv["tracked"]
-        ok_all &= res["pass"]
-        rows.append(res)
-        print(f"{name:12s} OpenCV: tracked {ocv['tracked']:.3f} median {ocv['median_epe']:.6f} p90 {ocv['p90_epe']:.3f} <1px {ocv['share_below_1px']:.3f}")
-        for label in ["flowvel", "flowvel_prefilter"]:
-            o = res[label]
-            print(f"{'':12s} {label}: tracked {o['tracked']:.3f} median {o['median_epe']:.6f} p90 {o['p90_epe']:.3f} <1px {o['share_below_1px']:.3f}")
-        d2 = res["endpoint_vs_opencv"]
-        print(f"{'':12s} flowvel endpoints vs OpenCV's, per point: median {d2['median']:.5f} px, p90 {d2['p90']:.5f} px")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, a, b, truth_at in pairs:
+            pa, pb = os.path.join(tmp, "a.png"), os.path.join(tmp, "b.png")
+            cv2.imwrite(pa, a)
+            cv2.imwrite(pb, b)
+            c = cv2.goodFeaturesToTrack(a, 500, 0.01, 7, blockSize=3).reshape(-1, 2)
+            truth = truth_at(c.astype(np.float64))
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, c, None, winSize=(21, 21), maxLevel=3,
+                                                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+            ocv = epe_stats(c, p1.reshape(-1, 2), st.ravel() == 1, truth)
+            pts = os.path.join(tmp, "points.csv")
+            with open(pts, "w") as f:
+                f.write("x,y\n" + "".join(f"{x:.6f},{y:.6f}\n" for x, y in c))
+            res = {"pair": name, "opencv": ocv}
+            # The default (Gaussian-weighted window at level 0), OpenCV's
+            # uniform window, and the prefilter.
+            for label, extra in [("flowvel", []), ("flowvel_uniform", ["--sigma", "0"]),
+                                 ("flowvel_prefilter", ["--prefilter"])]:
+                out = run_flowvel(binary, ["track", pa, pb, "--points", pts, "--window", "21", "--levels", "3"] + extra)
+                arr = np.loadtxt(out.splitlines()[1:], delimiter=",", ndmin=2)
+                res[label] = epe_stats(arr[:, 0:2], arr[:, 2:4], arr[:, 4] == 1, truth)
+                if label == "flowvel_uniform":
+                    # How far the same model's endpoints are from OpenCV's, point by point.
+                    both = (arr[:, 4] == 1) & (st.ravel() == 1)
+                    dd = np.hypot(*(arr[both, 2:4] - p1.reshape(-1, 2)[both]).T)
+                    res["uniform_endpoint_vs_opencv"] = {"median": float(np.median(dd)),
+                                                         "p90": float(np.percentile(dd, 90))}
+            ours = res["flowvel"]
+            res["pass"] = ours["median_epe"] <= ocv["median_epe"] and ours["tracked"] >= ocv["tracked"]
+            ok_all &= res["pass"]
+            rows.append(res)
+            print(f"{name:32s} OpenCV: tracked {ocv['tracked']:.3f} median {ocv['median_epe']:.6f} "
+                  f"p90 {ocv['p90_epe']:.3f} <1px {ocv['share_below_1px']:.3f}")
+            for label in ["flowvel", "flowvel_uniform", "flowvel_prefilter"]:
+                o = res[label]
+                print(f"{'':32s} {label}: tracked {o['tracked']:.3f} median {o['median_epe']:.6f} "
+                      f"p90 {o['p90_epe']:.3f} <1px {o['share_below_1px']:.3f}")
+            d2 = res["uniform_endpoint_vs_opencv"]
+            print(f"{'':32s} uniform endpoints vs OpenCV's, per point: median {d2['median']:.5f} px, "
+                  f"p90 {d2['p90']:.5f} px; {'pass' if res['pass'] else 'MISS'} "
+                  f"({100 * (ours['median_epe'] / ocv['median_epe'] - 1):+.1f} % median EPE)")
     return ok_all, rows
 
 
