@@ -61,6 +61,8 @@ fn track_detects_and_tracks_a_real_pair() {
     assert!(!ok && err.contains("584x388"), "{err}");
     let (ok, _, err) = run(&["track", a.to_str().unwrap(), b.to_str().unwrap(), "--window", "20"]);
     assert!(!ok && err.contains("--window"), "{err}");
+    let (ok, _, err) = run(&["track", a.to_str().unwrap(), b.to_str().unwrap(), "--sigma=-1"]);
+    assert!(!ok && err.contains("--sigma"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
