@@ -11,7 +11,10 @@
 //! are Scharr of the interpolated patch, which equals interpolating Scharr
 //! images (both are convolutions), so no level needs gradient images.
 //! Windows touching the border take whole-pixel gradients that are zero
-//! outside the image, as OpenCV pads its derivatives.
+//! outside the image, as OpenCV pads its derivatives. At the finest level
+//! the window is Gaussian-weighted ([`LkParams::window_sigma`]): the
+//! weights go into G and into the template gradients once, so the Newton
+//! kernel is the same for both windows.
 
 use crate::pyramid::{Level, Pyramid, PAD};
 use crate::VisionError;
@@ -36,6 +39,11 @@ pub struct LkParams {
     /// Estimate a gain that matches the next window's mean brightness to
     /// the template's (robust to exposure changes).
     pub gain: bool,
+    /// Estimate an offset `b` with `J' = gain J + b` (exposure and lighting
+    /// changes): alone, `b` matches the windows' means; with `gain`, the gain
+    /// matches their standard deviations and `b` their means (an affine
+    /// photometric model).
+    pub bias: bool,
     /// Stop coarse levels at `epsilon * 2^level` pixels of their own scale
     /// (the same precision in full-resolution pixels) instead of OpenCV's
     /// `epsilon` at every level; the finest level is unchanged.
@@ -51,6 +59,23 @@ pub struct LkParams {
 }
 
 impl LkParams {
+    /// Names of the photometric models for configs: `none`, `gain`, `bias`,
+    /// `gain+bias`.
+    pub const PHOTOMETRIC: [&'static str; 4] = ["none", "gain", "bias", "gain+bias"];
+
+    /// Sets `gain`/`bias` from a name of [`Self::PHOTOMETRIC`]; `None` for
+    /// an unknown name.
+    pub fn with_photometric(self, model: &str) -> Option<Self> {
+        let (gain, bias) = match model {
+            "none" => (false, false),
+            "gain" => (true, false),
+            "bias" => (false, true),
+            "gain+bias" => (true, true),
+            _ => return None,
+        };
+        Some(Self { gain, bias, ..self })
+    }
+
     /// The finest level's Gaussian sigma in pixels; 0 means uniform.
     pub fn sigma(&self) -> f32 {
         self.window_sigma.unwrap_or(self.window as f32 / 4.0)
@@ -67,6 +92,7 @@ impl Default for LkParams {
             min_eigen: 1e-4,
             forward_backward: None,
             gain: false,
+            bias: false,
             coarse_epsilon_scaling: true,
             window_sigma: None,
         }
@@ -577,8 +603,8 @@ fn newton_rhs(
     [bx, by]
 }
 
-/// Fast path of [`window_stats`]: sums of `J` and `|I - gain J|` over the
-/// first `win` columns.
+/// Fast path of [`window_stats`]: sums of `J`, `J^2` and `|I - gain J - bias|`
+/// over the first `win` columns.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn stats_rows<const S: usize>(
@@ -590,10 +616,10 @@ fn stats_rows<const S: usize>(
     rows: usize,
     win: usize,
     ti: &[f32],
-    gain: f32,
-) -> (f32, f32) {
+    photo: [f32; 2],
+) -> [f32; 3] {
     let mask: [f32; S] = core::array::from_fn(|k| if k < win { 1.0 } else { 0.0 });
-    let (mut sj, mut sa) = ([0f32; S], [0f32; S]);
+    let (mut sj, mut sq, mut sa) = ([0f32; S], [0f32; S], [0f32; S]);
     let mut top = [0f32; S];
     hlerp(&data[base..], wx, &mut top);
     for r in 0..rows {
@@ -601,17 +627,27 @@ fn stats_rows<const S: usize>(
         hlerp(&data[base + (r + 1) * pitch..], wx, &mut bot);
         let i = &ti[r * S..][..S];
         for k in 0..S {
-            let jv = wy[0] * top[k] + wy[1] * bot[k];
-            sj[k] += mask[k] * jv;
-            sa[k] += mask[k] * (i[k] - gain * jv).abs();
+            let jv = mask[k] * (wy[0] * top[k] + wy[1] * bot[k]);
+            sj[k] += jv;
+            sq[k] += jv * jv;
+            sa[k] += mask[k] * (i[k] - photo[0] * jv - photo[1]).abs();
         }
         top = bot;
     }
-    (sj.iter().sum(), sa.iter().sum())
+    [sj.iter().sum(), sq.iter().sum(), sa.iter().sum()]
 }
 
-/// Mean of the next window and mean absolute difference to the template
-/// (gain applied): for the gain estimate and the reported error.
+/// The next window's brightness statistics against the template.
+struct WindowStats {
+    mean: f32,
+    std: f32,
+    /// Mean absolute difference `|I - gain J - bias|`: the reported error.
+    mad: f32,
+}
+
+/// Mean and standard deviation of the next window and its mean absolute
+/// difference to the template under the photometric model `photo` =
+/// (gain, bias): for the gain/bias estimate and the reported error.
 #[allow(clippy::too_many_arguments)]
 fn window_stats(
     p: &Plane<'_, u8>,
@@ -621,26 +657,40 @@ fn window_stats(
     win: usize,
     stride: usize,
     ti: &[f32],
-    gain: f32,
-) -> (f32, f32) {
+    photo: [f32; 2],
+) -> WindowStats {
     let n = (win * win) as f32;
     let (wx, wy) = ([1.0 - f[0], f[0]], [1.0 - f[1], f[1]]);
-    if let Some((sj, sa)) = block_base(p, x0, y0, stride, win)
-        .and_then(|base| with_stride!(stride, stats_rows(p.data, base, p.pitch, wx, wy, win, win, ti, gain)))
-    {
-        return (sj / n, sa / n);
-    }
-    // Near the border: the padding is the mirror img_at computes, so one path serves.
-    let w = weights(f[0], f[1]);
-    let (mut sj, mut sa) = (0f32, 0f32);
-    for r in 0..win {
-        for j in 0..win {
-            let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
-            sj += jv;
-            sa += (ti[r * stride + j] - gain * jv).abs();
-        }
-    }
-    (sj / n, sa / n)
+    let sums = block_base(p, x0, y0, stride, win)
+        .and_then(|base| with_stride!(stride, stats_rows(p.data, base, p.pitch, wx, wy, win, win, ti, photo)))
+        .unwrap_or_else(|| {
+            // Near the border: the padding is the mirror img_at computes, so one path serves.
+            let w = weights(f[0], f[1]);
+            let mut s = [0f32; 3];
+            for r in 0..win {
+                for j in 0..win {
+                    let jv = bilerp(p, x0 + j as isize, y0 + r as isize, w, img_at);
+                    s[0] += jv;
+                    s[1] += jv * jv;
+                    s[2] += (ti[r * stride + j] - photo[0] * jv - photo[1]).abs();
+                }
+            }
+            s
+        });
+    let mean = sums[0] / n;
+    WindowStats { mean, std: (sums[1] / n - mean * mean).max(0.0).sqrt(), mad: sums[2] / n }
+}
+
+/// Gain and bias of `J' = gain J + bias` from the template's and the next
+/// window's statistics, as `params` enables them; (1, 0) otherwise.
+fn photometric(params: &LkParams, mean_i: f32, std_i: f32, next: &WindowStats) -> [f32; 2] {
+    let gain = match (params.gain, params.bias) {
+        (true, true) if next.std > 1.0 => (std_i / next.std).clamp(0.5, 2.0),
+        (true, false) if next.mean > 1.0 => (mean_i / next.mean).clamp(0.5, 2.0),
+        _ => 1.0,
+    };
+    let bias = if params.bias { mean_i - gain * next.mean } else { 0.0 };
+    [gain, bias]
 }
 
 impl Tracker {
@@ -803,13 +853,13 @@ impl Tracker {
         match out {
             Solve::Skip(status) => ([p0[0] + flow[0], p0[1] + flow[1]], status, 0.0),
             Solve::Done { q, status: LkStatus::OutOfImage, .. } => (q, LkStatus::OutOfImage, 0.0),
-            Solve::Done { q, status, gain } => {
+            Solve::Done { q, status, photo } => {
                 let half = (self.params.window / 2) as f32;
                 let (win, stride) = (self.params.window, self.params.window.next_multiple_of(LANES));
                 let (qx0, qy0) = ((q[0] - half).floor(), (q[1] - half).floor());
                 let nf = [q[0] - half - qx0, q[1] - half - qy0];
                 let nimg = Plane::new(&l0n.img, l0n);
-                let err = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, gain).1;
+                let err = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, photo).mad;
                 (q, status, err)
             }
         }
@@ -861,8 +911,18 @@ impl Tracker {
             return Solve::Skip(LkStatus::SmallEigen);
         }
         let inv = 1.0 / det;
-        let mean_i: f32 = if self.params.gain { self.ti.iter().sum::<f32>() / (win * win) as f32 } else { 0.0 };
-        let mut gain = 1.0f32;
+        let adapt = self.params.gain || self.params.bias;
+        let (mean_i, std_i) = if adapt {
+            let n = (win * win) as f32;
+            let mean = self.ti.iter().sum::<f32>() / n;
+            (mean, (self.ti.iter().map(|v| v * v).sum::<f32>() / n - mean * mean).max(0.0).sqrt())
+        } else {
+            (0.0, 0.0)
+        };
+        // b = sum (I - gain J - bias) g = sum (I - gain J) g - bias sum g: the
+        // offset needs only the template's gradient sums, not the kernel.
+        let gsum = if self.params.bias { [self.tx.iter().sum::<f32>(), self.ty.iter().sum::<f32>()] } else { [0.0; 2] };
+        let mut photo = [1.0f32, 0.0];
         let mut prev_delta = [0f32; 2];
         // Coarse levels only hand a start to the next one: epsilon in
         // level-0 pixels (eps 2^level here); level 0 keeps the full epsilon.
@@ -879,15 +939,13 @@ impl Tracker {
                 break;
             }
             let nf = [q[0] - half - qx0, q[1] - half - qy0];
-            if self.params.gain {
-                // Photometric model J' = gain J, gain from the window means.
-                let (mean_j, _) = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, 1.0);
-                if mean_j > 1.0 {
-                    gain = (mean_i / mean_j).clamp(0.5, 2.0);
-                }
+            if adapt {
+                let next = window_stats(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, [1.0, 0.0]);
+                photo = photometric(&self.params, mean_i, std_i, &next);
             }
             let [bx, by] =
-                newton_rhs(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, &self.tx, &self.ty, gain);
+                newton_rhs(&nimg, qx0 as isize, qy0 as isize, nf, win, stride, &self.ti, &self.tx, &self.ty, photo[0]);
+            let (bx, by) = (bx - photo[1] * gsum[0], by - photo[1] * gsum[1]);
             let d = [(a22 * bx - a12 * by) * inv, (a11 * by - a12 * bx) * inv];
             q = [q[0] + d[0], q[1] + d[1]];
             if d[0] * d[0] + d[1] * d[1] <= eps_level * eps_level {
@@ -902,7 +960,7 @@ impl Tracker {
             }
             prev_delta = d;
         }
-        Solve::Done { q, status, gain }
+        Solve::Done { q, status, photo }
     }
 }
 
@@ -911,8 +969,8 @@ enum Solve {
     /// The level could not be used (template off the image, too little texture).
     Skip(LkStatus),
     /// Iterated: the position in the level's pixels (at level 0 the image's),
-    /// why it stopped, and the gain in use.
-    Done { q: [f32; 2], status: LkStatus, gain: f32 },
+    /// why it stopped, and the photometric model (gain, bias) in use.
+    Done { q: [f32; 2], status: LkStatus, photo: [f32; 2] },
 }
 
 #[cfg(test)]
@@ -1069,6 +1127,44 @@ mod tests {
         let mut s2 = [LkStatus::Tracked];
         t.track(&pf, &pf, &[[100.0, 80.0]], &mut n2, &mut s2, &mut [0.0]).unwrap();
         assert_eq!(s2[0], LkStatus::SmallEigen);
+    }
+
+    /// An offset (+40 grey levels), and an offset with a contrast change
+    /// (x1.3, -40): the bias term, and gain with bias, follow them; plain LK
+    /// is pulled off.
+    #[test]
+    fn bias_and_gain_with_bias() {
+        let (w, h) = (160, 120);
+        let a = wave(w, h, 0.0, 0.0);
+        let b0 = wave(w, h, 2.5, 1.5);
+        let remap = |k: f32, c: f32| GrayImage {
+            data: b0.data.iter().map(|&v| (f32::from(v) * k + c).round().clamp(0.0, 255.0) as u8).collect(),
+            ..b0.clone()
+        };
+        let (mut pa, mut pb) = (Pyramid::new(w, h, 3).unwrap(), Pyramid::new(w, h, 3).unwrap());
+        pa.build(&a.view()).unwrap();
+        let pts = [[80.0f32, 60.0], [60.0, 50.0], [100.0, 70.0]];
+        for (k, c, gain) in [(1.0, 40.0, false), (1.3, -40.0, true)] {
+            pb.build(&remap(k, c).view()).unwrap();
+            let mut worst = [0f32; 2];
+            for (m, bias) in [false, true].into_iter().enumerate() {
+                let params = LkParams { gain: gain && bias, bias, ..LkParams::default() };
+                let mut t = Tracker::new(params, 4).unwrap();
+                let (mut next, mut st, mut err) = (pts, [LkStatus::Tracked; 3], [0f32; 3]);
+                t.track(&pa, &pb, &pts, &mut next, &mut st, &mut err).unwrap();
+                for (p, q) in pts.iter().zip(&next) {
+                    let e = ((q[0] - p[0] - 2.5).powi(2) + (q[1] - p[1] - 1.5).powi(2)).sqrt();
+                    worst[m] = worst[m].max(e);
+                }
+                if bias {
+                    assert!(st.iter().all(|s| s.is_tracked()), "{st:?}");
+                    // The residual is measured under the model: small once it fits.
+                    assert!(err.iter().all(|&e| e < 3.0), "x{k} {c:+}: residual {err:?}");
+                }
+            }
+            assert!(worst[1] < 0.05, "x{k} {c:+}: with the photometric model {} px off", worst[1]);
+            assert!(worst[0] > 2.0 * worst[1], "x{k} {c:+}: plain {} px vs model {} px", worst[0], worst[1]);
+        }
     }
 
     #[test]
