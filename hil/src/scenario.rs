@@ -3,6 +3,7 @@
 //! default, so a scenario states only what it changes. The built-in ones
 //! live in `scenarios/` at the workspace root and are embedded in the binary.
 
+use flowvel_vision::lk::LkParams;
 use serde::Deserialize;
 
 use crate::trajectory::{Leg, Plan};
@@ -281,6 +282,8 @@ pub struct PipelineSection {
     /// Gaussian weight of the LK window at the finest level, sigma in px;
     /// 0 for a uniform window, absent for a quarter of the window.
     pub window_sigma_px: Option<f64>,
+    /// Brightness model between frames: "none", "gain", "bias", "gain+bias".
+    pub photometric: String,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
 }
@@ -299,6 +302,7 @@ impl Default for PipelineSection {
             levels: 3,
             predicted_levels: 1,
             window_sigma_px: None,
+            photometric: "none".into(),
             topup_below: 0.9,
         }
     }
@@ -372,6 +376,9 @@ impl Scenario {
         }
         if self.pipeline.window < 5 || self.pipeline.window % 2 == 0 || self.pipeline.levels > 5 {
             return Err(self.bad("pipeline.window/levels", "window odd >= 5, levels <= 5"));
+        }
+        if LkParams::default().with_photometric(&self.pipeline.photometric).is_none() {
+            return Err(self.bad("pipeline.photometric", LkParams::PHOTOMETRIC.join(", ")));
         }
         if let Some(s) = self.pipeline.window_sigma_px {
             if !(s.is_finite() && (0.0..=self.pipeline.window as f64).contains(&s)) {

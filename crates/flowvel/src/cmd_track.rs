@@ -42,6 +42,9 @@ pub struct FrontArgs {
     /// 0 for a uniform window (OpenCV's model). Default: a quarter of the window.
     #[arg(long)]
     sigma: Option<f32>,
+    /// Brightness model between the frames: none, gain, bias or gain+bias.
+    #[arg(long, default_value = "none")]
+    photometric: String,
     /// Smooth the base image by a 3x3 binomial before tracking (reduces pixel locking).
     #[arg(long)]
     prefilter: bool,
@@ -49,14 +52,16 @@ pub struct FrontArgs {
 
 impl FrontArgs {
     fn lk(&self) -> LkParams {
-        LkParams {
+        let lk = LkParams {
             window: self.window,
             max_level: self.levels,
             max_iterations: self.iterations,
             epsilon: self.epsilon,
             window_sigma: self.sigma,
             ..LkParams::default()
-        }
+        };
+        // check() has rejected an unknown model.
+        lk.with_photometric(&self.photometric).unwrap_or(lk)
     }
 
     fn detect(&self) -> ShiTomasiParams {
@@ -77,6 +82,9 @@ impl FrontArgs {
         }
         if self.window < 3 || self.window % 2 == 0 {
             bail!("--window {} must be odd and at least 3", self.window);
+        }
+        if LkParams::default().with_photometric(&self.photometric).is_none() {
+            bail!("--photometric {:?}: one of {}", self.photometric, LkParams::PHOTOMETRIC.join(", "));
         }
         if let Some(s) = self.sigma {
             if !(s.is_finite() && (0.0..=self.window as f32).contains(&s)) {

@@ -148,6 +148,9 @@ pub struct PipelineCfg {
     /// measures the flow at the point, not averaged over the window. 0 for
     /// a uniform window (OpenCV's); absent for a quarter of the window.
     pub window_sigma_px: Option<f64>,
+    /// Brightness model between frames: "none", "gain", "bias" or
+    /// "gain+bias" (for auto exposure or changing light).
+    pub photometric: String,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
     /// Share of the frame interval after which top-up detection waits for a later frame.
@@ -170,6 +173,7 @@ impl Default for PipelineCfg {
             predicted_levels: 1,
             fallback_radius_px: 2.0,
             window_sigma_px: None,
+            photometric: "none".into(),
             topup_below: 0.9,
             detect_fraction: 0.6,
             imu_stale_ms: 100.0,
@@ -274,6 +278,9 @@ impl Config {
                 p.push(format!("pipeline.window_sigma_px = {s}: 0 (uniform) up to the window ({})", q.window));
             }
         }
+        if LkParams::default().with_photometric(&q.photometric).is_none() {
+            p.push(format!("pipeline.photometric = {:?}: one of {}", q.photometric, LkParams::PHOTOMETRIC.join(", ")));
+        }
         if !(0.0..=1.0).contains(&q.topup_below) {
             p.push(format!("pipeline.topup_below = {}: 0..1", q.topup_below));
         }
@@ -337,11 +344,15 @@ impl Config {
             ),
             features: FeatureSetParams {
                 max_features: q.max_features,
-                lk: LkParams {
-                    window: q.window,
-                    max_level: q.levels,
-                    window_sigma: q.window_sigma_px.map(|s| s as f32),
-                    ..LkParams::default()
+                lk: {
+                    let lk = LkParams {
+                        window: q.window,
+                        max_level: q.levels,
+                        window_sigma: q.window_sigma_px.map(|s| s as f32),
+                        ..LkParams::default()
+                    };
+                    // check() has named an unknown model already.
+                    lk.with_photometric(&q.photometric).unwrap_or(lk)
                 },
                 fallback_radius: q.fallback_radius_px as f32,
                 ..FeatureSetParams::default()

@@ -20,7 +20,7 @@ fn default_config_checks_and_errors_name_their_fields() {
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
 
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[camera]\nfps = 90\n[sonar]\naddress = 200\n[autopilot]\noutput = \"gps\"\n[pipeline]\nfallback_radius_px = -1.0\nwindow_sigma_px = -2.0\n").unwrap();
+    std::fs::write(&bad, "[camera]\nfps = 90\n[sonar]\naddress = 200\n[autopilot]\noutput = \"gps\"\n[pipeline]\nfallback_radius_px = -1.0\nwindow_sigma_px = -2.0\nphotometric = \"auto\"\n").unwrap();
     let e = flowvel(&["config", "check", bad.to_str().unwrap()]);
     assert_eq!(e.status.code(), Some(1));
     let msg = String::from_utf8_lossy(&e.stderr);
@@ -30,7 +30,8 @@ fn default_config_checks_and_errors_name_their_fields() {
         "autopilot.output",
         "pipeline.fallback_radius_px",
         "pipeline.window_sigma_px",
-        "5 problem",
+        "pipeline.photometric",
+        "6 problem",
     ] {
         assert!(msg.contains(f), "{f} missing: {msg}");
     }
