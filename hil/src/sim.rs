@@ -144,16 +144,9 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
         sonar_mount: SonarMount::along_optical_axis(p.sonar_offset.into(), p.sonar_cone_deg.to_radians()),
         features: FeatureSetParams {
             max_features: p.max_features,
-            lk: {
-                let lk = LkParams {
-                    window: p.window,
-                    max_level: p.levels,
-                    window_sigma: p.window_sigma_px.map(|s| s as f32),
-                    ..LkParams::default()
-                };
-                // validate() has rejected an unknown model.
-                lk.with_photometric(&p.photometric).unwrap_or(lk)
-            },
+            // validate() has rejected an unknown photometric model.
+            lk: LkParams::configured(p.window, p.levels, p.window_sigma_px.map(|s| s as f32), &p.photometric)
+                .unwrap_or_default(),
             ..FeatureSetParams::default()
         },
         // 32 two-point hypotheses: with 60 % inliers a failure has odds 1e-6.

@@ -76,6 +76,12 @@ impl LkParams {
         Some(Self { gain, bias, ..self })
     }
 
+    /// The defaults with a config's window, levels, window weight and
+    /// photometric model (`None` for an unknown model name).
+    pub fn configured(window: usize, max_level: usize, window_sigma: Option<f32>, photometric: &str) -> Option<Self> {
+        Self { window, max_level, window_sigma, ..Self::default() }.with_photometric(photometric)
+    }
+
     /// The finest level's Gaussian sigma in pixels; 0 means uniform.
     pub fn sigma(&self) -> f32 {
         self.window_sigma.unwrap_or(self.window as f32 / 4.0)

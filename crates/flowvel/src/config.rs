@@ -344,16 +344,9 @@ impl Config {
             ),
             features: FeatureSetParams {
                 max_features: q.max_features,
-                lk: {
-                    let lk = LkParams {
-                        window: q.window,
-                        max_level: q.levels,
-                        window_sigma: q.window_sigma_px.map(|s| s as f32),
-                        ..LkParams::default()
-                    };
-                    // check() has named an unknown model already.
-                    lk.with_photometric(&q.photometric).unwrap_or(lk)
-                },
+                // check() has named an unknown photometric model already.
+                lk: LkParams::configured(q.window, q.levels, q.window_sigma_px.map(|s| s as f32), &q.photometric)
+                    .unwrap_or_default(),
                 fallback_radius: q.fallback_radius_px as f32,
                 ..FeatureSetParams::default()
             },
