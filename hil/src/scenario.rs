@@ -377,11 +377,11 @@ impl Scenario {
         if self.pipeline.window < 5 || self.pipeline.window % 2 == 0 || self.pipeline.levels > 5 {
             return Err(self.bad("pipeline.window/levels", "window odd >= 5, levels <= 5"));
         }
-        if LkParams::default().with_photometric(&self.pipeline.photometric).is_none() {
+        if !LkParams::PHOTOMETRIC.contains(&self.pipeline.photometric.as_str()) {
             return Err(self.bad("pipeline.photometric", LkParams::PHOTOMETRIC.join(", ")));
         }
         if let Some(s) = self.pipeline.window_sigma_px {
-            if !(s.is_finite() && (0.0..=self.pipeline.window as f64).contains(&s)) {
+            if !LkParams::sigma_in_range(self.pipeline.window, s) {
                 return Err(self.bad("pipeline.window_sigma_px", "0 (uniform) up to the window"));
             }
         }

@@ -82,6 +82,12 @@ impl LkParams {
         Self { window, max_level, window_sigma, ..Self::default() }.with_photometric(photometric)
     }
 
+    /// Whether `sigma` (px) is a usable window weight for a `window`-pixel
+    /// window: 0 (uniform) up to the window itself.
+    pub fn sigma_in_range(window: usize, sigma: f64) -> bool {
+        sigma.is_finite() && (0.0..=window as f64).contains(&sigma)
+    }
+
     /// The finest level's Gaussian sigma in pixels; 0 means uniform.
     pub fn sigma(&self) -> f32 {
         self.window_sigma.unwrap_or(self.window as f32 / 4.0)
@@ -714,8 +720,8 @@ impl Tracker {
             return Err(VisionError::BadParameter("LK iterations and epsilon"));
         }
         let sigma = params.sigma();
-        if !(sigma.is_finite() && sigma >= 0.0) {
-            return Err(VisionError::BadParameter("LK window sigma must be finite and not negative"));
+        if !LkParams::sigma_in_range(params.window, f64::from(sigma)) {
+            return Err(VisionError::BadParameter("LK window sigma must be 0 (uniform) up to the window"));
         }
         let stride = params.window.next_multiple_of(LANES);
         let n = params.window * stride;
@@ -1042,8 +1048,8 @@ mod tests {
     /// stretched horizontally about x = 0 (flow grows with x). The uniform
     /// window reports the flow of the textured pixels' centre, left of the
     /// point; the weighted one is nearer the truth. A point whose weighted
-    /// solve fails (its window centre runs off the image) keeps the uniform
-    /// result instead of being lost.
+    /// solve fails (no texture under the weights) keeps the uniform result
+    /// instead of being lost.
     #[test]
     fn weighted_window_measures_the_flow_at_the_point() {
         let (w, h) = (160, 80);

@@ -52,16 +52,12 @@ pub struct FrontArgs {
 
 impl FrontArgs {
     fn lk(&self) -> LkParams {
-        let lk = LkParams {
-            window: self.window,
-            max_level: self.levels,
+        LkParams {
             max_iterations: self.iterations,
             epsilon: self.epsilon,
-            window_sigma: self.sigma,
-            ..LkParams::default()
-        };
-        // check() has rejected an unknown model.
-        lk.with_photometric(&self.photometric).unwrap_or(lk)
+            // check() has rejected an unknown photometric model.
+            ..LkParams::configured(self.window, self.levels, self.sigma, &self.photometric).unwrap_or_default()
+        }
     }
 
     fn detect(&self) -> ShiTomasiParams {
@@ -83,11 +79,11 @@ impl FrontArgs {
         if self.window < 3 || self.window % 2 == 0 {
             bail!("--window {} must be odd and at least 3", self.window);
         }
-        if LkParams::default().with_photometric(&self.photometric).is_none() {
+        if !LkParams::PHOTOMETRIC.contains(&self.photometric.as_str()) {
             bail!("--photometric {:?}: one of {}", self.photometric, LkParams::PHOTOMETRIC.join(", "));
         }
         if let Some(s) = self.sigma {
-            if !(s.is_finite() && (0.0..=self.window as f32).contains(&s)) {
+            if !LkParams::sigma_in_range(self.window, f64::from(s)) {
                 bail!("--sigma {s} must be between 0 (uniform window) and the window ({})", self.window);
             }
         }

@@ -274,11 +274,11 @@ impl Config {
             p.push(format!("pipeline.fallback_radius_px = {}: 0.25..64 px", q.fallback_radius_px));
         }
         if let Some(s) = q.window_sigma_px {
-            if !(s.is_finite() && (0.0..=q.window as f64).contains(&s)) {
+            if !LkParams::sigma_in_range(q.window, s) {
                 p.push(format!("pipeline.window_sigma_px = {s}: 0 (uniform) up to the window ({})", q.window));
             }
         }
-        if LkParams::default().with_photometric(&q.photometric).is_none() {
+        if !LkParams::PHOTOMETRIC.contains(&q.photometric.as_str()) {
             p.push(format!("pipeline.photometric = {:?}: one of {}", q.photometric, LkParams::PHOTOMETRIC.join(", ")));
         }
         if !(0.0..=1.0).contains(&q.topup_below) {
