@@ -92,6 +92,8 @@ pub struct FixSolver {
     pub solve: SolveConfig,
     rejector: Option<Rejector>,
     motions: Vec<FeatureMotion>,
+    /// Index in the track list of each motion (for the recorder's annotations).
+    motion_track: Vec<u16>,
     /// Floor of the velocity standard deviation per axis (m/s): the
     /// residual-based covariance knows nothing of height or gyro errors.
     pub sigma_floor: f64,
@@ -126,6 +128,7 @@ impl FixSolver {
             solve,
             rejector: reject.map(|c| Rejector::new(capacity, c)),
             motions: Vec::with_capacity(capacity),
+            motion_track: Vec::with_capacity(capacity),
             sigma_floor: 0.02,
             relative_sigma: 0.01,
             min_points: 8,
@@ -156,6 +159,13 @@ impl FixSolver {
     /// second, and the rotation over that interval (from the gyro
     /// history) replaces the interval's mean rate for it: SPEC section 4
     /// holds per feature, the solve then sees one common rate.
+    /// The last solve's points: for each, its index in the track list and,
+    /// with rejection on, whether the solve kept it.
+    pub fn last_points(&self) -> (&[u16], Option<&[bool]>) {
+        let inl = self.rejector.as_ref().map(|r| r.inliers()).filter(|m| m.len() >= self.motion_track.len());
+        (&self.motion_track, inl.map(|m| &m[..self.motion_track.len()]))
+    }
+
     pub fn fix(
         &mut self,
         tracks: &[Track],
@@ -168,7 +178,8 @@ impl FixSolver {
         }
         let omega_cam = self.mount.r_cam_body.transform_vector(&l.omega_body);
         self.motions.clear();
-        for t in tracks.iter().filter(|t| t.status.is_tracked()) {
+        self.motion_track.clear();
+        for (k, t) in tracks.iter().enumerate().filter(|(_, t)| t.status.is_tracked()) {
             if self.motions.len() == self.motions.capacity() {
                 break;
             }
@@ -196,6 +207,7 @@ impl FixSolver {
                 }
             };
             self.motions.push(FeatureMotion { x, xdot });
+            self.motion_track.push(k.min(usize::from(u16::MAX)) as u16);
         }
         let tracked = self.motions.len();
         let need = self.min_points.max(self.solve.min_points).max(3);
