@@ -10,6 +10,7 @@
 
 pub mod ardupilot;
 pub mod devices;
+pub mod replay;
 pub mod scenario;
 pub mod scene;
 pub mod sim;

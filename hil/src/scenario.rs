@@ -55,6 +55,10 @@ pub struct Scenario {
     /// there); `None` for a built-in scenario.
     #[serde(skip)]
     pub source_dir: Option<PathBuf>,
+    /// The TOML it was parsed from (a recording carries it, so a replay
+    /// rebuilds the same loop).
+    #[serde(skip)]
+    pub source_text: String,
 }
 
 /// The kinds of injected fault.
@@ -97,6 +101,7 @@ impl Default for Scenario {
             pipeline: PipelineSection::default(),
             faults: Vec::new(),
             source_dir: None,
+            source_text: String::new(),
         }
     }
 }
@@ -390,8 +395,9 @@ impl Scenario {
     }
 
     pub fn parse(name: &str, text: &str) -> Result<Self, ScenarioError> {
-        let s: Scenario =
+        let mut s: Scenario =
             toml::from_str(text).map_err(|e| ScenarioError::Parse { name: name.to_string(), msg: e.to_string() })?;
+        s.source_text = text.to_string();
         s.validate()?;
         Ok(s)
     }

@@ -8,6 +8,7 @@ use std::rc::Rc;
 use flowvel_core::{CameraMount, Intrinsics, RejectConfig, SolveConfig, SonarMount};
 use flowvel_mavlink::{mem_pipe, LinkConfig, MemEnd, OutputMode};
 use flowvel_msgs::{Clock, Micros, SimClock};
+use flowvel_record::{RecFrames, RecI2c, RecTransport, RecordOptions, RecordReport, Recorder, TruthSample};
 use flowvel_runtime::{
     CameraTiming, CostModel, Counters, FilterConfig, FilterStats, FrameOutcome, Guards, NoFix, PublishConfig,
     PublishStats, Runtime, RuntimeConfig, Stage, StageTimes, Summary, Timing,
@@ -36,7 +37,7 @@ pub const DEFAULT_TEXTURE: &[u8] = include_bytes!("../../data/aerial/seneca_IMG_
 pub const DATA_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../data");
 
 /// The loop under test, on simulated devices.
-pub type SimRuntime = Runtime<SimClock, MemEnd, SimSonar>;
+pub type SimRuntime = Runtime<SimClock, RecTransport<MemEnd>, RecI2c<SimSonar>>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum HilError {
@@ -46,6 +47,8 @@ pub enum HilError {
     Start(#[from] flowvel_runtime::StartError),
     #[error("{0}")]
     Config(String),
+    #[error(transparent)]
+    Record(#[from] flowvel_record::RecordError),
 }
 
 /// How to run a scenario.
@@ -64,6 +67,8 @@ pub struct HilOptions {
     pub rs_compensation: Option<bool>,
     /// Overrides the duration, s.
     pub duration_s: Option<f64>,
+    /// Record the flight to an MCAP file.
+    pub record: Option<RecordOptions>,
 }
 
 /// One published estimate against the truth.
@@ -121,6 +126,8 @@ pub struct FlightLog {
     pub fps: f64,
     pub focal_px: f64,
     pub width: u32,
+    /// What the recorder wrote, when recording.
+    pub recording: Option<RecordReport>,
 }
 
 /// Built parts of a flight, before it runs.
@@ -142,15 +149,23 @@ pub struct Hil {
     /// The loop's configuration, to start it again after a `restart` fault.
     cfg: RuntimeConfig,
     sonar_fault: Rc<Cell<SonarFault>>,
+    /// The recorder, when recording (`HilOptions::record`).
+    pub recorder: Option<Rc<Recorder>>,
 }
 
 /// The MB1242 model under the real driver, with the scenario's noise.
-fn sim_sonar(world: &Rc<World>, clock: &SimClock, s: &Scenario, fault: &Rc<Cell<SonarFault>>) -> MaxSonar<SimSonar> {
+fn sim_sonar(
+    world: &Rc<World>,
+    clock: &SimClock,
+    s: &Scenario,
+    fault: &Rc<Cell<SonarFault>>,
+    rec: Option<Rc<Recorder>>,
+) -> MaxSonar<RecI2c<SimSonar>> {
     let mut dev = SimSonar::new(world.clone(), clock.clone(), s.seed);
     dev.noise_cm = s.noise.sonar_cm;
     dev.nack_probability = s.noise.sonar_nack;
     dev.fault = fault.clone();
-    MaxSonar::new(dev, flowvel_sonar::DEFAULT_ADDRESS, clock.now_us())
+    MaxSonar::new(RecI2c::new(dev, rec), flowvel_sonar::DEFAULT_ADDRESS, clock.now_us())
 }
 
 /// See [`Hil::stamp_hook`].
@@ -335,7 +350,11 @@ impl Hil {
         let mut autopilot = SimAutopilot::new(world.clone(), ap_end, noise, s.seed);
         autopilot.garbage_every = n.garbage_every;
         let sonar_fault = Rc::new(Cell::new(SonarFault::None));
-        let sonar = sim_sonar(&world, &clock, s, &sonar_fault);
+        let recorder = match &opts.record {
+            Some(ro) => Some(Rc::new(Recorder::start(ro, &hil_metadata(s, opts))?)),
+            None => None,
+        };
+        let sonar = sim_sonar(&world, &clock, s, &sonar_fault, recorder.clone());
         let c = &s.camera;
         let model = CameraModel {
             fps: c.fps,
@@ -346,7 +365,8 @@ impl Hil {
             gain_wobble: (c.gain_wobble, c.gain_period_s),
         };
         let camera = SimCamera::new(world.clone(), cfg.intrinsics, model, s.seed);
-        let runtime = Runtime::new(cfg.clone(), clock.clone(), our_end, Some(sonar))?;
+        let runtime =
+            Runtime::new(cfg.clone(), clock.clone(), RecTransport::new(our_end, recorder.clone()), Some(sonar))?;
         Ok(Self {
             clock,
             world,
@@ -362,6 +382,7 @@ impl Hil {
             stamp_hook: None,
             cfg,
             sonar_fault,
+            recorder,
         })
     }
 
@@ -396,10 +417,8 @@ impl Hil {
     pub fn run(mut self, progress: &mut dyn FnMut(f64)) -> FlightLog {
         const STEP_US: u64 = 1000;
         let end_us = (self.duration_s * 1e6) as u64;
-        let mut samples = Vec::new();
-        let mut frames = Vec::new();
+        let mut scorer = Scorer::default();
         let mut next_progress = 0u64;
-        let mut v0: Option<Vector3<f64>> = None;
         let mut frame_index = 0u64;
         // What runs before a restart leave behind.
         let mut done = Done::default();
@@ -427,55 +446,30 @@ impl Hil {
                 self.clock.advance(STEP_US);
                 continue;
             }
-            let out = self.runtime.step(&mut Hooked {
-                cam: &mut self.camera,
-                hook: &mut self.stamp_hook,
-                index: &mut frame_index,
+            let rec = self.recorder.as_deref();
+            if let Some(r) = rec {
+                r.set_now(now);
+                if now % 10_000 == 0 {
+                    r.truth(truth_sample(&self.world, now));
+                }
+            }
+            let out = self.runtime.step(&mut RecFrames {
+                inner: &mut Hooked { cam: &mut self.camera, hook: &mut self.stamp_hook, index: &mut frame_index },
+                rec,
             });
+            if let (Some(r), Some(o)) = (rec, &out) {
+                let stamp = self.runtime.features().frame_times().map_or(now, |(_, t1)| t1);
+                r.outcome(&self.runtime, o, stamp);
+                if let FrameOutcome::Fix { estimate, .. } = o {
+                    r.truth(truth_sample(&self.world, estimate.t_us));
+                }
+            }
             self.autopilot.read_incoming(now);
-            if v0.is_none() && self.runtime.history().last_imu_us().is_some() {
-                let t = self.runtime.history().last_imu_us().unwrap_or(0);
-                let v_int = self.runtime.history().v_int_at(t).unwrap_or_else(Vector3::zeros);
-                v0 = Some(self.world.truth(t).v_ned - v_int);
-            }
-            if let Some(o) = out {
-                let fs = self.runtime.features();
-                let tracked = fs.tracks().iter().filter(|t| t.status.is_tracked()).count();
-                let fix = matches!(o, FrameOutcome::Fix { .. });
-                frames.push(FrameRecord {
-                    t_s: now as f64 * 1e-6,
-                    features: fs.features().len(),
-                    tracked,
-                    fix,
-                    outcome: match o {
-                        FrameOutcome::Fix { .. } => "fix",
-                        FrameOutcome::NoFix(n) => n.name(),
-                    },
-                    stage_us: self.runtime.times.last_us,
-                });
-                if let FrameOutcome::Fix { fix, estimate: e } = o {
-                    let truth = self.world.truth(e.t_us);
-                    let imu_only = self
-                        .runtime
-                        .history()
-                        .v_int_at(e.t_us)
-                        .map(|v| v + v0.unwrap_or_else(Vector3::zeros))
-                        .unwrap_or_else(|| Vector3::from(e.v_ned));
-                    samples.push(Sample {
-                        t_s: e.t_us as f64 * 1e-6,
-                        v_est: e.v_ned,
-                        v_true: truth.v_ned.into(),
-                        v_imu_only: imu_only.into(),
-                        height_m: -truth.p_ned.z,
-                        used: fix.used,
-                        quality: e.quality,
-                        fix_age_ms: e.t_us.saturating_sub(e.t_exposure_us) as f64 * 1e-3,
-                    });
-                }
-                if let FrameOutcome::NoFix(NoFix::WrongFrameSize) = o {
-                    self.notes.push("frame size mismatch".into());
-                }
-            }
+            let world = &self.world;
+            scorer.after_step(&self.runtime, now, out, &|t| {
+                let tr = world.truth(t);
+                Some((tr.v_ned, -tr.p_ned.z))
+            });
             if now >= next_progress {
                 progress(now as f64 / end_us.max(1) as f64);
                 next_progress = now + end_us / 100 + 1;
@@ -487,10 +481,12 @@ impl Hil {
         if !down {
             done.add(&self.runtime);
         }
+        let recording = self.recorder.take().map(|r| r.finish());
         let s = &self.scenario;
+        self.notes.append(&mut scorer.notes);
         FlightLog {
-            samples,
-            frames,
+            samples: scorer.samples,
+            frames: scorer.frames,
             counters: done.counters,
             filter: done.filter,
             publish: done.publish,
@@ -510,6 +506,7 @@ impl Hil {
             fps: s.camera.fps,
             focal_px: s.camera.mode.focal_px(s.camera.width),
             width: s.camera.width,
+            recording,
             scenario: self.scenario,
         }
     }
@@ -520,11 +517,105 @@ impl Hil {
         let mut cfg = self.cfg.clone();
         cfg.publish.reset_counter_start = self.runtime.publisher().reset_counter().wrapping_add(1);
         let (ap_end, our_end) = mem_pipe(1 << 16);
-        let sonar = sim_sonar(&self.world, &self.clock, &self.scenario, &self.sonar_fault);
-        self.runtime = Runtime::new(cfg, self.clock.clone(), our_end, Some(sonar))?;
+        let rec = self.recorder.clone();
+        let sonar = sim_sonar(&self.world, &self.clock, &self.scenario, &self.sonar_fault, rec.clone());
+        self.runtime = Runtime::new(cfg, self.clock.clone(), RecTransport::new(our_end, rec), Some(sonar))?;
         self.autopilot.reconnect(ap_end);
         Ok(())
     }
+}
+
+/// Scores the loop's outcomes against a truth: the one code path behind the
+/// summaries and reports of `flowvel hil` and `flowvel replay`.
+#[derive(Debug, Default)]
+pub struct Scorer {
+    pub samples: Vec<Sample>,
+    pub frames: Vec<FrameRecord>,
+    pub notes: Vec<String>,
+    /// Truth minus IMU integral at the first IMU sample: the IMU-only baseline's start.
+    v0: Option<Vector3<f64>>,
+}
+
+impl Scorer {
+    /// After each step: what the frame came to and, with a fix and a truth
+    /// (`truth(t)` = NED velocity and height at t), the published estimate
+    /// against it.
+    pub fn after_step<C: Clock, T: flowvel_mavlink::Transport, I: embedded_hal::i2c::I2c>(
+        &mut self,
+        rt: &Runtime<C, T, I>,
+        now: Micros,
+        out: Option<FrameOutcome>,
+        truth: &dyn Fn(Micros) -> Option<(Vector3<f64>, f64)>,
+    ) {
+        if self.v0.is_none() {
+            if let Some(t) = rt.history().last_imu_us() {
+                let v_int = rt.history().v_int_at(t).unwrap_or_else(Vector3::zeros);
+                self.v0 = Some(truth(t).map_or_else(Vector3::zeros, |(v, _)| v) - v_int);
+            }
+        }
+        let Some(o) = out else { return };
+        let fs = rt.features();
+        let tracked = fs.tracks().iter().filter(|t| t.status.is_tracked()).count();
+        let fix = matches!(o, FrameOutcome::Fix { .. });
+        self.frames.push(FrameRecord {
+            t_s: now as f64 * 1e-6,
+            features: fs.features().len(),
+            tracked,
+            fix,
+            outcome: match o {
+                FrameOutcome::Fix { .. } => "fix",
+                FrameOutcome::NoFix(n) => n.name(),
+            },
+            stage_us: rt.times.last_us,
+        });
+        if let FrameOutcome::Fix { fix, estimate: e } = o {
+            if let Some((v_true, height)) = truth(e.t_us) {
+                let imu_only = rt
+                    .history()
+                    .v_int_at(e.t_us)
+                    .map(|v| v + self.v0.unwrap_or_else(Vector3::zeros))
+                    .unwrap_or_else(|| Vector3::from(e.v_ned));
+                self.samples.push(Sample {
+                    t_s: e.t_us as f64 * 1e-6,
+                    v_est: e.v_ned,
+                    v_true: v_true.into(),
+                    v_imu_only: imu_only.into(),
+                    height_m: height,
+                    used: fix.used,
+                    quality: e.quality,
+                    fix_age_ms: e.t_us.saturating_sub(e.t_exposure_us) as f64 * 1e-3,
+                });
+            }
+        }
+        if let FrameOutcome::NoFix(NoFix::WrongFrameSize) = o {
+            if self.notes.is_empty() {
+                self.notes.push("frame size mismatch".into());
+            }
+        }
+    }
+}
+
+/// The truth at `t` as a recording stores it.
+fn truth_sample(world: &World, t: Micros) -> TruthSample {
+    let tr = world.truth(t);
+    TruthSample { t_us: t, v_ned: tr.v_ned.into(), p_ned: tr.p_ned.into(), q_wxyz: [tr.q.w, tr.q.i, tr.q.j, tr.q.k] }
+}
+
+/// What a HIL recording says about itself: enough to rebuild its loop.
+fn hil_metadata(s: &Scenario, opts: &HilOptions) -> Vec<(&'static str, String)> {
+    let mut m = vec![
+        ("source", "hil".to_string()),
+        ("version", env!("CARGO_PKG_VERSION").to_string()),
+        ("scenario_name", s.name.clone()),
+        ("scenario", s.source_text.clone()),
+    ];
+    if let Some(r) = opts.reject {
+        m.push(("reject", r.to_string()));
+    }
+    if let Some(r) = opts.rs_compensation {
+        m.push(("rs_compensation", r.to_string()));
+    }
+    m
 }
 
 /// What finished runs of the loop leave for the summary.
