@@ -14,6 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use crate::plot::{save_figure, Format, HistPanel, LinePanel, Panel, Series, COLORS};
+use crate::recording::{print_recording, RecordArgs};
 
 #[derive(Debug, Args)]
 pub struct HilArgs {
@@ -51,12 +52,14 @@ pub struct HilArgs {
     /// Fly only this many seconds.
     #[arg(long)]
     pub duration: Option<f64>,
+    #[command(flatten)]
+    pub record: RecordArgs,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
 }
 
-fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
+pub fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
     if quiet || !std::io::stderr().is_terminal() {
         return ProgressBar::hidden();
     }
@@ -78,7 +81,7 @@ pub fn fly(s: &Scenario, opts: &HilOptions, quiet: bool) -> Result<FlightLog> {
     Ok(log)
 }
 
-fn print_summary(s: &FlightSummary) {
+pub fn print_summary(s: &FlightSummary) {
     let p = |label: &str, e: &flowvel_hil::sim::AxisErrors| {
         println!(
             "  {label:<22} north {:.4}  east {:.4}  down {:.4}  horizontal {:.4}",
@@ -197,6 +200,7 @@ pub fn run(a: &HilArgs) -> Result<()> {
         reject: a.reject,
         rs_compensation: a.rs_compensation,
         duration_s: a.duration,
+        record: a.record.options(),
     };
     if let Some(d) = a.duration {
         anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
@@ -204,6 +208,9 @@ pub fn run(a: &HilArgs) -> Result<()> {
     let log = fly(&s, &opts, a.quiet)?;
     let summary = log.summary();
     print_summary(&summary);
+    if let Some(r) = &log.recording {
+        print_recording(r);
+    }
     if let Some(p) = &a.json {
         write_json(p, &summary)?;
     }
@@ -214,7 +221,7 @@ pub fn run(a: &HilArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
+pub fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
     if let Some(d) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
@@ -223,7 +230,7 @@ fn write_json(p: &Path, v: &impl Serialize) -> Result<()> {
 }
 
 /// Plots and an HTML page with them embedded (SVG inline, PNG as data URLs).
-fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) -> Result<()> {
+pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) -> Result<()> {
     let fig = |stem: &str| dir.join(format!("{stem}.{}", format.ext()));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let axes = ["north", "east", "down"];

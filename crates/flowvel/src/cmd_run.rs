@@ -19,6 +19,8 @@ pub struct RunArgs {
     /// Stop after this many seconds (0 = run until killed).
     #[arg(long, default_value_t = 0.0)]
     pub seconds: f64,
+    #[command(flatten)]
+    pub record: crate::recording::RecordArgs,
 }
 
 #[cfg(all(target_os = "linux", feature = "libcamera"))]
@@ -45,6 +47,16 @@ pub fn run(a: &RunArgs) -> Result<()> {
         &stop_signals,
         nix::sys::signalfd::SfdFlags::SFD_NONBLOCK | nix::sys::signalfd::SfdFlags::SFD_CLOEXEC,
     )?;
+    // After the signal mask: the writer thread inherits it.
+    let recorder = match a.record.options() {
+        Some(o) => {
+            let text = std::fs::read_to_string(&a.config).unwrap_or_default();
+            let meta =
+                [("source", "run".to_string()), ("version", env!("CARGO_PKG_VERSION").to_string()), ("config", text)];
+            Some(std::rc::Rc::new(flowvel_record::Recorder::start(&o, &meta)?))
+        }
+        None => None,
+    };
     let clock = MonotonicClock::new();
     // Our clock's zero on CLOCK_MONOTONIC, which the sensor timestamps use.
     let mono0 = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)?;
@@ -53,11 +65,13 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let sonar = if cfg.sonar.enabled {
         let driver = crate::sonar_bus::Driver::parse(&cfg.sonar.driver).unwrap_or(crate::sonar_bus::Driver::Linux);
         let bus = crate::sonar_bus::SonarBus::open(driver, &cfg.sonar.bus)?;
+        let bus = flowvel_record::RecI2c::new(bus, recorder.clone());
         Some(flowvel_sonar::MaxSonar::new(bus, cfg.sonar.address, clock.now_us()))
     } else {
         None
     };
     let mut led = crate::led::open(cfg.board.status_led_gpio);
+    let conn = flowvel_record::RecTransport::new(conn, recorder.clone());
     let mut rt = Runtime::new(rt_cfg, clock, conn, sonar)?;
     struct One<'a>(Option<Frame<'a>>);
     impl FrameSource for One<'_> {
@@ -76,7 +90,14 @@ pub fn run(a: &RunArgs) -> Result<()> {
             Ok(view) => {
                 let now = rt.now_us();
                 let mut src = One(Some(Frame { t_exposure_us: t_exp, t_arrival_us: now, view }));
-                rt.step(&mut src);
+                let rec = recorder.as_deref();
+                if let Some(r) = rec {
+                    r.set_now(now);
+                }
+                let out = rt.step(&mut flowvel_record::RecFrames { inner: &mut src, rec });
+                if let (Some(r), Some(o)) = (rec, &out) {
+                    r.outcome(&rt, o, t_exp);
+                }
             }
             Err(_) => bad += 1,
         }
@@ -87,6 +108,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
         stopped_by.is_none()
     })?;
     drop(led);
+    if let Some(r) = recorder.as_deref() {
+        crate::recording::print_recording(&r.finish());
+    }
     if let Some(s) = stopped_by {
         eprintln!("stopped by signal {s}");
     }

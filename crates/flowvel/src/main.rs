@@ -12,6 +12,7 @@ mod camera;
 mod cmd_capture;
 mod cmd_doctor;
 mod cmd_hil;
+mod cmd_replay;
 mod cmd_run;
 mod cmd_solve;
 mod cmd_track;
@@ -20,6 +21,7 @@ mod csvin;
 mod intrinsics;
 mod led;
 mod plot;
+mod recording;
 mod sonar_bus;
 mod study;
 
@@ -43,6 +45,12 @@ enum Command {
     TrackSeq(cmd_track::TrackSeqArgs),
     /// Fly a simulated scenario through the real loop (default: the thesis's square).
     Hil(cmd_hil::HilArgs),
+    /// Replay a recording (MCAP from --record, or a plain folder) through the same loop.
+    ///
+    /// On a simulated clock driven by the recording's timestamps; with truth in the
+    /// recording it reports what `flowvel hil` does. A deterministic HIL recording
+    /// replays to the same estimates; `--set KEY=VALUE` changes a parameter.
+    Replay(cmd_replay::ReplayArgs),
     /// Measure the largest speed still measured within 10 % per height and camera mode.
     Vmax(cmd_hil::VmaxArgs),
     /// Fly: the loop with the real camera, sonar and autopilot (needs the libcamera backend).
@@ -109,6 +117,7 @@ fn main() -> ExitCode {
         Command::Track(a) => cmd_track::track(a),
         Command::TrackSeq(a) => cmd_track::track_seq(a),
         Command::Hil(a) => cmd_hil::run(a),
+        Command::Replay(a) => cmd_replay::run(a),
         Command::Vmax(a) => cmd_hil::vmax(a),
         Command::Doctor(a) => match cmd_doctor::run(a) {
             Ok(cmd_doctor::Verdict::Ok) => Ok(()),

@@ -1,0 +1,167 @@
+//! `flowvel replay INPUT`: a recording (MCAP from `--record`, or a plain
+//! folder, README "Recordings") through the same loop on a simulated clock,
+//! with the summary and report of `flowvel hil`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use flowvel_hil::replay::{folder_config, folder_meta, replay, ReplayOptions};
+use flowvel_hil::{HilOptions, Scenario};
+use flowvel_record::read::Recording;
+use flowvel_runtime::RuntimeConfig;
+
+use crate::cmd_hil::{print_summary, progress_bar, report, write_json};
+use crate::config::Config;
+use crate::plot::Format;
+use crate::recording::{print_recording, RecordArgs};
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// An MCAP recording (`flowvel hil|run --record`) or a folder with
+    /// recording.toml, frames.csv, imu.csv (or rates.csv), attitude.csv,
+    /// range.csv and optionally truth.csv.
+    pub input: PathBuf,
+    /// Write the JSON summary here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write plots and a self-contained HTML page into this folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = Format::Svg)]
+    pub plot_format: Format,
+    #[command(flatten)]
+    pub record: RecordArgs,
+    /// The flight configuration for a folder or a `run` recording (default:
+    /// the one the recording carries, or the documented default).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Change one setting of the recording's scenario or configuration,
+    /// e.g. `--set pipeline.reject=false` or `--set pipeline.max_features=150`
+    /// (a TOML value; repeatable), to compare a parameter on the same data.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Write the recording as a plain folder (PGM frames and CSV) and stop.
+    #[arg(long, value_name = "DIR")]
+    pub export_folder: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Sets `key` (dotted) in a TOML document to `value` (a TOML value, or a
+/// bare string).
+pub fn set_toml(text: &str, assignment: &str) -> Result<String> {
+    let (key, value) =
+        assignment.split_once('=').with_context(|| format!("--set `{assignment}`: expected KEY=VALUE"))?;
+    let mut doc: toml::Table = toml::from_str(text).context("the recording's settings are not TOML")?;
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim()))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let (last, path) = parts.split_last().with_context(|| format!("--set `{assignment}`: empty key"))?;
+    let mut table = &mut doc;
+    for p in path {
+        let entry = table.entry((*p).to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry.as_table_mut().with_context(|| format!("--set `{assignment}`: `{p}` is not a table"))?;
+    }
+    table.insert((*last).to_string(), parsed);
+    Ok(toml::to_string(&doc)?)
+}
+
+fn apply_sets(mut text: String, sets: &[String]) -> Result<String> {
+    for s in sets {
+        text = set_toml(&text, s)?;
+    }
+    Ok(text)
+}
+
+/// The loop a recording asks for, with the command line's changes.
+fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>)> {
+    let meta = |k: &str| rec.metadata.get(k).cloned();
+    match meta("source").as_deref() {
+        Some("hil") => {
+            let text = meta("scenario").filter(|t| !t.is_empty()).context("the HIL recording carries no scenario")?;
+            let text = apply_sets(text, &a.set)?;
+            let name = meta("scenario_name").unwrap_or_else(|| "recorded".into());
+            let s = Scenario::parse(&name, &text)?;
+            let flag = |k: &str| meta(k).and_then(|v| v.parse::<bool>().ok());
+            let opts =
+                HilOptions { reject: flag("reject"), rs_compensation: flag("rs_compensation"), ..Default::default() };
+            Ok((flowvel_hil::sim::runtime_config(&s, &opts)?, Some(s)))
+        }
+        Some("run") | Some("folder") | None => {
+            let text = match (&a.config, meta("config")) {
+                (Some(p), _) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                (None, Some(t)) => t,
+                (None, None) => crate::config::DEFAULT_TOML.to_string(),
+            };
+            let cfg = Config::parse(&apply_sets(text, &a.set)?)?;
+            let mut rt = cfg.runtime()?;
+            if let Some(m) = &rec.folder {
+                rt = folder_config(rt, m).map_err(|e| anyhow::anyhow!(e))?;
+            }
+            Ok((rt, None))
+        }
+        Some(other) => bail!("recording from `{other}`: this version reads hil, run and folder recordings"),
+    }
+}
+
+pub fn run(a: &ReplayArgs) -> Result<()> {
+    let rec = if a.input.is_dir() {
+        flowvel_record::folder::read(&a.input)?
+    } else {
+        flowvel_record::read::read_mcap(&a.input)?
+    };
+    let (cfg, scenario) = loop_config(&rec, a)?;
+    if let Some(dir) = &a.export_folder {
+        let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));
+        let n = flowvel_record::folder::write(&rec, &meta, dir)?;
+        println!("{n} frames and their inputs written to {}", dir.display());
+        return Ok(());
+    }
+    let metadata = vec![
+        ("source", rec.metadata.get("source").cloned().unwrap_or_else(|| "folder".into())),
+        ("replay_of", rec.source.clone()),
+        ("scenario", scenario.as_ref().map(|s| s.source_text.clone()).unwrap_or_default()),
+        ("scenario_name", scenario.as_ref().map(|s| s.name.clone()).unwrap_or_default()),
+    ];
+    let opts = ReplayOptions { record: a.record.options(), scenario, metadata };
+    let pb = progress_bar(a.quiet, "replay");
+    let log = replay(&rec, cfg, &opts, &mut |f| pb.set_position((f * 1000.0) as u64))?;
+    pb.finish_and_clear();
+    let summary = log.summary();
+    print_summary(&summary);
+    if let Some(r) = &log.recording {
+        print_recording(r);
+    }
+    if let Some(p) = &a.json {
+        write_json(p, &summary)?;
+    }
+    if let Some(dir) = &a.report {
+        report(dir, &log, &summary, a.plot_format)?;
+        println!("report: {}", dir.join("index.html").display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn set_toml_changes_nested_values_and_keeps_the_rest() {
+        let t = "name = \"x\"\n[pipeline]\nreject = true\nmax_features = 100\n";
+        let u = set_toml(t, "pipeline.reject=false").unwrap();
+        let v: toml::Table = toml::from_str(&u).unwrap();
+        assert_eq!(v["pipeline"]["reject"].as_bool(), Some(false));
+        assert_eq!(v["pipeline"]["max_features"].as_integer(), Some(100));
+        let u = set_toml(&u, "camera.light = indoor").unwrap();
+        let v: toml::Table = toml::from_str(&u).unwrap();
+        assert_eq!(v["camera"]["light"].as_str(), Some("indoor"));
+        assert!(set_toml(t, "no-equals-sign").is_err());
+        assert!(set_toml(t, "name.sub=1").is_err());
+    }
+}
