@@ -30,7 +30,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use crate::ardupilot::{ApParams, ArduPilotModel};
 use crate::devices::{AutopilotLog, Nack};
 use crate::scenario::Scenario;
-use crate::sim::{FlightLog, HilError, Scorer};
+use crate::sim::{FlightLog, Grab, HilError, Scorer, Snapshot};
 
 /// How to replay.
 #[derive(Debug, Clone, Default)]
@@ -370,6 +370,7 @@ pub fn replay(
     let end_us = rec.end_us();
     let truth = |t: Micros| rec.truth_at(t).filter(|s| s.v_ned.iter().all(|x| x.is_finite()));
     let mut scorer = Scorer::default();
+    let mut snapshot = None;
     let mut next_progress = 0;
     let mut estimates = 0u64;
     while clock.now_us() <= end_us {
@@ -382,7 +383,12 @@ pub fn replay(
                 r.truth(s);
             }
         }
-        let out = rt.step(&mut RecFrames { inner: &mut frames, rec: r });
+        let mut grab = Grab { inner: &mut frames, want: snapshot.is_none() && now >= end_us / 2, got: None };
+        let out = rt.step(&mut RecFrames { inner: &mut grab, rec: r });
+        let got = grab.got.take();
+        if let (Some(o), None) = (&out, &snapshot) {
+            snapshot = Snapshot::take(got, &rt, o, now);
+        }
         if let (Some(r), Some(o)) = (r, &out) {
             let stamp = rt.features().frame_times().map_or(now, |(_, t1)| t1);
             r.outcome(&rt, o, stamp);
@@ -457,6 +463,7 @@ pub fn replay(
         focal_px: cfg.intrinsics.fx,
         width: cfg.intrinsics.width,
         recording,
+        snapshot,
         scenario,
     })
 }

@@ -128,6 +128,57 @@ pub struct FlightLog {
     pub width: u32,
     /// What the recorder wrote, when recording.
     pub recording: Option<RecordReport>,
+    /// One frame from the middle of the flight with its tracks, for the report.
+    pub snapshot: Option<Snapshot>,
+}
+
+/// A frame and what the loop made of its features.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    pub t_s: f64,
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<u8>,
+    pub points: Vec<flowvel_record::TrackPoint>,
+}
+
+/// A camera whose next frame can be kept (once, for the report).
+pub(crate) struct Grab<'a, F> {
+    pub inner: &'a mut F,
+    pub want: bool,
+    pub got: Option<(u32, u32, Vec<u8>)>,
+}
+
+impl<F: FrameSource> FrameSource for Grab<'_, F> {
+    fn take(&mut self) -> Option<Frame<'_>> {
+        let f = self.inner.take()?;
+        if self.want && self.got.is_none() {
+            let mut px = Vec::with_capacity(f.view.width() * f.view.height());
+            for y in 0..f.view.height() {
+                px.extend_from_slice(f.view.row(y));
+            }
+            self.got = Some((f.view.width() as u32, f.view.height() as u32, px));
+        }
+        Some(f)
+    }
+    fn dropped(&self) -> u64 {
+        self.inner.dropped()
+    }
+}
+
+impl Snapshot {
+    /// From a grabbed frame and the loop's state after it.
+    pub(crate) fn take<C: Clock, T: flowvel_mavlink::Transport, I: embedded_hal::i2c::I2c>(
+        got: Option<(u32, u32, Vec<u8>)>,
+        rt: &Runtime<C, T, I>,
+        out: &FrameOutcome,
+        now: Micros,
+    ) -> Option<Self> {
+        let (width, height, pixels) = got?;
+        let mut points = Vec::new();
+        flowvel_record::track_points(rt, matches!(out, FrameOutcome::Fix { .. }), &mut points);
+        Some(Self { t_s: now as f64 * 1e-6, width, height, pixels, points })
+    }
 }
 
 /// Built parts of a flight, before it runs.
@@ -418,6 +469,7 @@ impl Hil {
         const STEP_US: u64 = 1000;
         let end_us = (self.duration_s * 1e6) as u64;
         let mut scorer = Scorer::default();
+        let mut snapshot = None;
         let mut next_progress = 0u64;
         let mut frame_index = 0u64;
         // What runs before a restart leave behind.
@@ -453,10 +505,16 @@ impl Hil {
                     r.truth(truth_sample(&self.world, now));
                 }
             }
-            let out = self.runtime.step(&mut RecFrames {
+            let mut grab = Grab {
                 inner: &mut Hooked { cam: &mut self.camera, hook: &mut self.stamp_hook, index: &mut frame_index },
-                rec,
-            });
+                want: snapshot.is_none() && now >= end_us / 2,
+                got: None,
+            };
+            let out = self.runtime.step(&mut RecFrames { inner: &mut grab, rec });
+            let got = grab.got.take();
+            if let (Some(o), None) = (&out, &snapshot) {
+                snapshot = Snapshot::take(got, &self.runtime, o, now);
+            }
             if let (Some(r), Some(o)) = (rec, &out) {
                 let stamp = self.runtime.features().frame_times().map_or(now, |(_, t1)| t1);
                 r.outcome(&self.runtime, o, stamp);
@@ -507,6 +565,7 @@ impl Hil {
             focal_px: s.camera.mode.focal_px(s.camera.width),
             width: s.camera.width,
             recording,
+            snapshot,
             scenario: self.scenario,
         }
     }

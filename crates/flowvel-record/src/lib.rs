@@ -134,6 +134,32 @@ pub(crate) enum Record {
     Truth { t: Micros, s: TruthSample },
 }
 
+/// The loop's tracks of the last frame into `out` (cleared first): used
+/// by the solve, rejected by it (only when the frame had a fix: `fixed`),
+/// or lost by the tracker. No allocation once `out` has the capacity.
+pub fn track_points<C, T, I>(rt: &flowvel_runtime::Runtime<C, T, I>, fixed: bool, out: &mut Vec<TrackPoint>)
+where
+    C: flowvel_msgs::Clock,
+    T: flowvel_mavlink::Transport,
+    I: embedded_hal::i2c::I2c,
+{
+    out.clear();
+    for tr in rt.features().tracks() {
+        let kind = if tr.status.is_tracked() { PointKind::Inlier } else { PointKind::Lost };
+        out.push(TrackPoint { prev: tr.prev, next: tr.next, kind });
+    }
+    // Only a fixed frame's solve speaks for this frame's tracks.
+    if fixed {
+        if let (idx, Some(inl)) = rt.solver().last_points() {
+            for (&k, &keep) in idx.iter().zip(inl) {
+                if let (Some(p), false) = (out.get_mut(usize::from(k)), keep) {
+                    p.kind = PointKind::Rejected;
+                }
+            }
+        }
+    }
+}
+
 /// Shared between the loop's side and the writer.
 #[derive(Debug, Default)]
 pub(crate) struct Shared {
@@ -349,21 +375,7 @@ impl Recorder {
             self.send(Record::Estimate { t, e });
         }
         if let Some(mut pts) = self.buffer(&self.point_pool, &self.point_buffers_made) {
-            pts.clear();
-            for tr in tracks {
-                let kind = if tr.status.is_tracked() { PointKind::Inlier } else { PointKind::Lost };
-                pts.push(TrackPoint { prev: tr.prev, next: tr.next, kind });
-            }
-            // Only a fixed frame's solve speaks for this frame's tracks.
-            if fix.is_some() {
-                if let (idx, Some(inl)) = rt.solver().last_points() {
-                    for (&k, &keep) in idx.iter().zip(inl) {
-                        if let (Some(p), false) = (pts.get_mut(usize::from(k)), keep) {
-                            p.kind = PointKind::Rejected;
-                        }
-                    }
-                }
-            }
+            track_points(rt, fix.is_some(), &mut pts);
             self.send(Record::Annotations { t, stamp_us, points: pts });
         }
         self.slow(rt);

@@ -49,6 +49,7 @@ pub(crate) struct Writer {
     point_pool: SyncSender<Vec<TrackPoint>>,
     rx_parser: Parser,
     tx_parser: Parser,
+    scratch: Vec<u8>,
 }
 
 /// An MCAP error with the system's reason ("No space left on device").
@@ -95,6 +96,7 @@ impl Writer {
             point_pool,
             rx_parser: Parser::new(),
             tx_parser: Parser::new(),
+            scratch: Vec::new(),
         })
     }
 
@@ -119,12 +121,15 @@ impl Writer {
     }
 
     fn put(&mut self, topic: &'static str, t_us: Micros, v: &Value) {
+        match serde_json::to_vec(v) {
+            Ok(d) => self.put_bytes(topic, t_us, &d),
+            Err(e) => self.stop(e.to_string()),
+        }
+    }
+
+    fn put_bytes(&mut self, topic: &'static str, t_us: Micros, data: &[u8]) {
         let Some(&channel_id) = self.channels.get(topic) else { return };
         let Some(w) = self.mcap.as_mut() else { return };
-        let data = match serde_json::to_vec(v) {
-            Ok(d) => d,
-            Err(e) => return self.stop(e.to_string()),
-        };
         self.seq = self.seq.wrapping_add(1);
         let header = mcap::records::MessageHeader {
             channel_id,
@@ -132,13 +137,37 @@ impl Writer {
             log_time: t_us * 1000,
             publish_time: t_us * 1000,
         };
-        match w.write_to_known_channel(&header, &data) {
+        match w.write_to_known_channel(&header, data) {
             Ok(()) => {
                 self.shared.written.fetch_add(1, Ordering::Relaxed);
                 self.shared.bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
             }
             Err(e) => self.stop(format!("write failed: {}", chain(&e))),
         }
+    }
+
+    /// An image as `foxglove.RawImage` JSON, written straight into a reused
+    /// buffer: the pixels are most of what the writer does.
+    #[allow(clippy::too_many_arguments)]
+    fn image(&mut self, t: Micros, exposure_us: Micros, arrival_us: Micros, dropped: u64, w: u32, h: u32, px: &[u8]) {
+        use std::io::Write as _;
+        let mut out = std::mem::take(&mut self.scratch);
+        out.clear();
+        let _ = write!(
+            out,
+            "{{\"timestamp\":{{\"sec\":{},\"nsec\":{}}},\"frame_id\":\"camera\",\"width\":{w},\"height\":{h},\
+             \"encoding\":\"mono8\",\"step\":{w},\"exposure_us\":{exposure_us},\"arrival_us\":{arrival_us},\
+             \"dropped_before\":{dropped},\"data\":\"",
+            exposure_us / 1_000_000,
+            (exposure_us % 1_000_000) * 1000
+        );
+        let start = out.len();
+        out.resize(start + base64::encoded_len(px.len(), true).unwrap_or(0), 0);
+        let n = base64::engine::general_purpose::STANDARD.encode_slice(px, &mut out[start..]).unwrap_or(0);
+        out.truncate(start + n);
+        out.extend_from_slice(b"\"}");
+        self.put_bytes(topic::IMAGE, t, &out);
+        self.scratch = out;
     }
 
     pub fn run(mut self, rx: Receiver<Record>) {
@@ -180,19 +209,7 @@ impl Writer {
                 }
             }
             Record::Image { t, exposure_us, arrival_us, dropped, width, height, buf } => {
-                let v = json!({
-                    "timestamp": stamp(exposure_us),
-                    "frame_id": "camera",
-                    "width": width,
-                    "height": height,
-                    "encoding": "mono8",
-                    "step": width,
-                    "data": b64(&buf),
-                    "exposure_us": exposure_us,
-                    "arrival_us": arrival_us,
-                    "dropped_before": dropped,
-                });
-                self.put(topic::IMAGE, t, &v);
+                self.image(t, exposure_us, arrival_us, dropped, width, height, &buf);
                 let _ = self.pool.try_send(buf);
             }
             Record::Annotations { t, stamp_us, points } => {
@@ -335,6 +352,11 @@ fn annotations(stamp_us: Micros, points: &[TrackPoint]) -> Value {
         let mut lines = Vec::new();
         let mut dots = Vec::new();
         for p in points.iter().filter(|p| p.kind == kind) {
+            if kind == PointKind::Lost {
+                // Where it was: the tracker's last guess means nothing.
+                dots.push(json!({ "x": p.prev[0], "y": p.prev[1] }));
+                continue;
+            }
             lines.push(json!({ "x": p.prev[0], "y": p.prev[1] }));
             lines.push(json!({ "x": p.next[0], "y": p.next[1] }));
             dots.push(json!({ "x": p.next[0], "y": p.next[1] }));

@@ -338,6 +338,15 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
             "deterministic clock".into()
         }
     ));
+    if let Some(snap) = &log.snapshot {
+        let svg = snapshot_svg(snap)?;
+        std::fs::write(dir.join("frame.svg"), &svg).with_context(|| format!("writing {}", dir.display()))?;
+        html.push_str(&format!(
+            "<h2>frame at {:.2} s with its tracks</h2><p>green: used by the solve, red: rejected (mover, other \
+             plane), grey: lost by the tracker; each line from where the feature was to where it is.</p>{svg}",
+            snap.t_s
+        ));
+    }
     html.push_str("<table><tr><th></th><th>north</th><th>east</th><th>down</th><th>horizontal</th></tr>");
     for (label, e) in [
         ("RMS error [m/s]", &s.rms_m_s),
@@ -380,6 +389,42 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
     html.push_str("</body></html>\n");
     std::fs::write(dir.join("index.html"), html)
         .with_context(|| format!("writing {}", dir.join("index.html").display()))
+}
+
+/// The frame as an embedded PNG under its tracks, one SVG (no font needed).
+fn snapshot_svg(snap: &flowvel_hil::sim::Snapshot) -> Result<String> {
+    use flowvel_record::PointKind;
+    use std::fmt::Write as _;
+    let img = image::GrayImage::from_raw(snap.width, snap.height, snap.pixels.clone())
+        .context("the snapshot's pixels do not fill its size")?;
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png).context("encoding the snapshot")?;
+    let (w, h) = (snap.width, snap.height);
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\">\
+         <image width=\"{w}\" height=\"{h}\" href=\"data:image/png;base64,{}\"/>",
+        base64(png.get_ref())
+    );
+    for p in &snap.points {
+        let c = match p.kind {
+            PointKind::Inlier => "#1ee632",
+            PointKind::Rejected => "#f2261a",
+            // Where a lost feature was: the tracker's last guess means nothing.
+            PointKind::Lost => {
+                let _ =
+                    write!(svg, "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"#999999\"/>", p.prev[0], p.prev[1]);
+                continue;
+            }
+        };
+        let _ = write!(
+            svg,
+            "<line x1=\"{:.1}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"{c}\" stroke-width=\"1.5\"/>\
+             <circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"{c}\"/>",
+            p.prev[0], p.prev[1], p.next[0], p.next[1], p.next[0], p.next[1]
+        );
+    }
+    svg.push_str("</svg>");
+    Ok(svg)
 }
 
 fn escape(s: &str) -> String {

@@ -1,0 +1,68 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! `flowvel hil --record` then `flowvel replay`: the same figures from the
+//! recording, a parameter changed with `--set` changes them, an exported
+//! folder replays, and a broken file is a clear error (exit 1, no panic).
+
+use std::process::Command;
+
+fn flowvel(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_flowvel")).args(args).output().unwrap()
+}
+
+fn json(p: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+#[test]
+fn record_replay_and_change_a_parameter() {
+    let dir = std::env::temp_dir().join(format!("flowvel-replay-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let hil = flowvel(&[
+        "hil",
+        "--scenario",
+        "canyon",
+        "--duration",
+        "3",
+        "--quiet",
+        "--record",
+        &p("c.mcap"),
+        "--json",
+        &p("hil.json"),
+    ]);
+    assert!(hil.status.success(), "{}", String::from_utf8_lossy(&hil.stderr));
+    assert!(String::from_utf8_lossy(&hil.stdout).contains("recording: "));
+
+    let rep = flowvel(&["replay", &p("c.mcap"), "--quiet", "--json", &p("replay.json")]);
+    assert!(rep.status.success(), "{}", String::from_utf8_lossy(&rep.stderr));
+    let (a, b) = (json(&dir.join("hil.json")), json(&dir.join("replay.json")));
+    assert_eq!(a["fixes"], b["fixes"]);
+    assert_eq!(a["rms_m_s"], b["rms_m_s"], "replay of a deterministic recording");
+    assert_eq!(a["max_err_m_s"], b["max_err_m_s"]);
+
+    let off = flowvel(&["replay", &p("c.mcap"), "--quiet", "--set", "pipeline.reject=false", "--json", &p("off.json")]);
+    assert!(off.status.success(), "{}", String::from_utf8_lossy(&off.stderr));
+    let c = json(&dir.join("off.json"));
+    let (with, without) = (b["rms_m_s"]["horizontal"].as_f64().unwrap(), c["rms_m_s"]["horizontal"].as_f64().unwrap());
+    println!("canyon 3 s replayed: rejection on {with:.4} m/s, off {without:.4} m/s");
+    assert!(without > 2.0 * with, "rejection off must show on the same data: {with} vs {without}");
+
+    let ex = flowvel(&["replay", &p("c.mcap"), "--export-folder", &p("folder")]);
+    assert!(ex.status.success(), "{}", String::from_utf8_lossy(&ex.stderr));
+    assert!(dir.join("folder/recording.toml").is_file() && dir.join("folder/frames/000000.pgm").is_file());
+    let fr = flowvel(&["replay", &p("folder"), "--quiet", "--json", &p("folder.json")]);
+    assert!(fr.status.success(), "{}", String::from_utf8_lossy(&fr.stderr));
+    assert!(json(&dir.join("folder.json"))["fixes"].as_u64().unwrap() > 50);
+
+    let bytes = std::fs::read(dir.join("c.mcap")).unwrap();
+    std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() / 3]).unwrap();
+    let bad = flowvel(&["replay", &p("cut.mcap"), "--quiet"]);
+    assert_eq!(bad.status.code(), Some(1));
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(msg.contains("cut.mcap") && !msg.contains("panicked"), "{msg}");
+    let bad = flowvel(&["replay", &p("c.mcap"), "--quiet", "--set", "pipeline.max_features=-3"]);
+    assert_ne!(bad.status.code(), Some(0));
+    assert!(!String::from_utf8_lossy(&bad.stderr).contains("panicked"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
