@@ -90,6 +90,26 @@ impl CameraMount {
     pub fn lever_cam(&self) -> Vector3<f64> {
         self.r_cam_body.transform_vector(&self.lever_body)
     }
+
+    /// A camera physically rotated away from [`CameraMount::nadir`] by
+    /// `rpy` = (roll, pitch, yaw) radians about the body's axes (FRD; the
+    /// rotation `R_d = Rz(yaw) Ry(pitch) Rx(roll)` applied to the camera's
+    /// axes in body): `R_cb = R_cb,nadir R_d^T`.
+    pub fn nadir_rotated(lever_body: Vector3<f64>, rpy: Vector3<f64>) -> Self {
+        let mut m = Self::nadir(lever_body);
+        let d = UnitQuaternion::from_euler_angles(rpy.x, rpy.y, rpy.z);
+        m.r_cam_body *= d.inverse();
+        m
+    }
+
+    /// The camera's rotation away from the nominal nadir mount, (roll,
+    /// pitch, yaw) radians about the body's axes: the inverse of
+    /// [`CameraMount::nadir_rotated`].
+    pub fn rotation_from_nadir(&self) -> Vector3<f64> {
+        let d = (Self::nadir(Vector3::zeros()).r_cam_body.inverse() * self.r_cam_body).inverse();
+        let (r, p, y) = d.euler_angles();
+        Vector3::new(r, p, y)
+    }
 }
 
 #[cfg(test)]
@@ -137,6 +157,19 @@ mod tests {
         assert!((r[(1, 2)] - 2.0 * (y * z - w * x)).abs() < 1e-12);
         assert!((r[(0, 1)] - 2.0 * (x * y - w * z)).abs() < 1e-12);
         assert!((r[(2, 1)] - 2.0 * (w * x + y * z)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rotated_mount_round_trips() {
+        let rpy = Vector3::new(0.03, -0.04, 0.05);
+        let m = CameraMount::nadir_rotated(Vector3::zeros(), rpy);
+        assert!((m.rotation_from_nadir() - rpy).norm() < 1e-12);
+        // A positive pitch (right-handed about body y) turns the optical
+        // axis (body down) towards body forward.
+        let p = CameraMount::nadir_rotated(Vector3::zeros(), Vector3::new(0.0, 0.1, 0.0));
+        let axis_body = p.r_cam_body.inverse_transform_vector(&Vector3::z());
+        assert!(axis_body.x > 0.09, "{axis_body:?}");
+        assert!(CameraMount::nadir(Vector3::zeros()).rotation_from_nadir().norm() < 1e-12);
     }
 
     #[test]
