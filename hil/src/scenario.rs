@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use flowvel_vision::lk::LkParams;
 use serde::Deserialize;
 
-use crate::trajectory::{Leg, Plan};
+use crate::trajectory::{Leg, Plan, Rock};
 
 /// Built-in scenarios: (name, TOML text).
-pub const BUILTIN: [(&str, &str); 9] = [
+pub const BUILTIN: [(&str, &str); 11] = [
     ("square", include_str!("../../scenarios/square.toml")),
     ("canyon", include_str!("../../scenarios/canyon.toml")),
     ("fast", include_str!("../../scenarios/fast.toml")),
@@ -21,12 +21,14 @@ pub const BUILTIN: [(&str, &str); 9] = [
     ("movers", include_str!("../../scenarios/movers.toml")),
     ("roof", include_str!("../../scenarios/roof.toml")),
     ("lowtex", include_str!("../../scenarios/lowtex.toml")),
+    ("mountcal", include_str!("../../scenarios/mountcal.toml")),
+    ("mountcal-level", include_str!("../../scenarios/mountcal-level.toml")),
 ];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
     #[error(
-        "scenario `{0}` is neither built in (square, canyon, fast, hover-drift, dash200, faults, movers, roof, lowtex) nor a readable file: {1}"
+        "scenario `{0}` is neither built in (square, canyon, fast, hover-drift, dash200, faults, movers, roof, lowtex, mountcal, mountcal-level) nor a readable file: {1}"
     )]
     NotFound(String, String),
     #[error("scenario `{name}`: {msg}")]
@@ -51,6 +53,8 @@ pub struct Scenario {
     pub pipeline: PipelineSection,
     /// Injected faults, each for a while.
     pub faults: Vec<FaultSection>,
+    /// The true mount, where it differs from the configured one.
+    pub truth: TruthSection,
     /// The folder of the scenario file (relative texture paths start
     /// there); `None` for a built-in scenario.
     #[serde(skip)]
@@ -96,9 +100,24 @@ impl Default for Scenario {
             noise: NoiseSection::default(),
             pipeline: PipelineSection::default(),
             faults: Vec::new(),
+            truth: TruthSection::default(),
             source_dir: None,
         }
     }
+}
+
+/// The mount as it really is on the simulated airframe: the world (the
+/// rendered camera, the sonar on it) uses it, the loop keeps the configured
+/// one (`[pipeline] lever_arm`, a nadir camera). Absent: the same.
+#[derive(Debug, Clone, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TruthSection {
+    /// True T1: camera relative to the IMU, body FRD, m; absent: `[pipeline] lever_arm`.
+    pub lever_arm: Option<[f64; 3]>,
+    /// The camera's true rotation away from the nominal nadir mount,
+    /// [roll, pitch, yaw] degrees about the body's axes
+    /// (`CameraMount::nadir_rotated`).
+    pub camera_rotation_deg: [f64; 3],
 }
 
 /// Pi Camera v2 (IMX219) modes and their geometry, SPEC section 12: the
@@ -254,6 +273,11 @@ pub struct TrajectorySection {
     pub final_hold_s: f64,
     /// [amplitude m, period s] of a gentle wander (hover realism); [0, 0] = none.
     pub wander: [f64; 2],
+    /// Attitude rocking on top of the flown attitude (a drone turned by
+    /// hand): amplitude per body axis [roll, pitch, yaw], degrees; zeros = none.
+    pub rock_deg: [f64; 3],
+    /// Period of the rocking per axis, s.
+    pub rock_period_s: [f64; 3],
     pub legs: Vec<LegSection>,
 }
 
@@ -267,6 +291,8 @@ impl Default for TrajectorySection {
             initial_hold_s: 1.0,
             final_hold_s: 1.0,
             wander: [0.0, 0.0],
+            rock_deg: [0.0; 3],
+            rock_period_s: [2.0, 2.6, 3.1],
             legs: Vec::new(),
         }
     }
@@ -503,12 +529,33 @@ impl Scenario {
                 return Err(self.bad("faults", "start_s >= 0 and duration_s > 0 required"));
             }
         }
+        let t = &self.trajectory;
+        if t.rock_deg.iter().any(|a| !(a.is_finite() && a.abs() <= 45.0)) {
+            return Err(self.bad("trajectory.rock_deg", "each amplitude finite, within +-45 deg"));
+        }
+        if t.rock_period_s.iter().any(|p| !(p.is_finite() && *p >= 0.2)) {
+            return Err(self.bad("trajectory.rock_period_s", "each period finite, >= 0.2 s"));
+        }
+        let tr = &self.truth;
+        if tr.lever_arm.is_some_and(|l| l.iter().any(|x| !(x.is_finite() && x.abs() <= 2.0))) {
+            return Err(self.bad("truth.lever_arm", "each component finite, within +-2 m"));
+        }
+        if tr.camera_rotation_deg.iter().any(|a| !(a.is_finite() && a.abs() <= 30.0)) {
+            return Err(self.bad("truth.camera_rotation_deg", "each angle finite, within +-30 deg"));
+        }
         if let Some(s) = self.pipeline.window_sigma_px {
             if !LkParams::sigma_in_range(self.pipeline.window, s) {
                 return Err(self.bad("pipeline.window_sigma_px", "0 (uniform) up to the window"));
             }
         }
         Ok(())
+    }
+
+    /// The true mount of the simulated airframe (`[truth]`, else the configured one).
+    pub fn true_mount(&self) -> flowvel_core::CameraMount {
+        let t = &self.truth;
+        let lever = t.lever_arm.unwrap_or(self.pipeline.lever_arm);
+        flowvel_core::CameraMount::nadir_rotated(lever.into(), t.camera_rotation_deg.map(f64::to_radians).into())
     }
 
     /// The flight plan in SI units.
@@ -527,6 +574,11 @@ impl Scenario {
             initial_hold_s: t.initial_hold_s,
             final_hold_s: t.final_hold_s,
             wander: (t.wander[0] > 0.0 && t.wander[1] > 0.0).then_some((t.wander[0], t.wander[1])),
+            rock: t
+                .rock_deg
+                .iter()
+                .any(|a| *a != 0.0)
+                .then(|| Rock { amplitude: t.rock_deg.map(f64::to_radians), period: t.rock_period_s }),
         }
     }
 }
@@ -559,5 +611,13 @@ mod tests {
         assert!(Scenario::parse("x", "[camera]\nlight = \"indoor\"\nlatency_ms = 35\n").is_ok());
         let e = Scenario::parse("x", "[noise]\nsonar_nack = 2.0\n").unwrap_err().to_string();
         assert!(e.contains("noise.sonar_nack"), "{e}");
+        let e = Scenario::parse("x", "[truth]\ncamera_rotation_deg = [0, 45, 0]\n").unwrap_err().to_string();
+        assert!(e.contains("truth.camera_rotation_deg"), "{e}");
+        let e = Scenario::parse("x", "[truth]\nlever_arm = [0, nan, 0]\n").unwrap_err().to_string();
+        assert!(e.contains("truth.lever_arm"), "{e}");
+        let e = Scenario::parse("x", "[trajectory]\nrock_period_s = [0, 1, 1]\n").unwrap_err().to_string();
+        assert!(e.contains("trajectory.rock_period_s"), "{e}");
+        let s = Scenario::parse("x", "[pipeline]\nlever_arm = [0.1, 0, 0]\n").unwrap();
+        assert_eq!(s.true_mount(), flowvel_core::CameraMount::nadir([0.1, 0.0, 0.0].into()));
     }
 }

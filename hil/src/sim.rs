@@ -64,6 +64,9 @@ pub struct HilOptions {
     pub rs_compensation: Option<bool>,
     /// Overrides the duration, s.
     pub duration_s: Option<f64>,
+    /// Overrides the configured mount the loop uses (e.g. a calibrated
+    /// one); the world keeps the scenario's true mount.
+    pub mount: Option<CameraMount>,
 }
 
 /// One published estimate against the truth.
@@ -139,6 +142,9 @@ pub struct Hil {
     /// Called with each frame's index and exposure stamp before the loop
     /// sees it: tests mis-stamp frames through it.
     pub stamp_hook: Option<StampHook>,
+    /// Called after every step of the loop with what it returned: a
+    /// driver collects per-frame observations through it (mount calibration).
+    pub step_hook: Option<StepHook>,
     /// The loop's configuration, to start it again after a `restart` fault.
     cfg: RuntimeConfig,
     sonar_fault: Rc<Cell<SonarFault>>,
@@ -155,6 +161,9 @@ fn sim_sonar(world: &Rc<World>, clock: &SimClock, s: &Scenario, fault: &Rc<Cell<
 
 /// See [`Hil::stamp_hook`].
 pub type StampHook = Box<dyn FnMut(u64, &mut Micros)>;
+
+/// See [`Hil::step_hook`].
+pub type StepHook = Box<dyn FnMut(&SimRuntime, Option<&FrameOutcome>)>;
 
 /// The camera as the loop sees it, with the stamp hook applied.
 struct Hooked<'a> {
@@ -234,7 +243,7 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
     let reject = opts.reject.unwrap_or(p.reject);
     Ok(RuntimeConfig {
         intrinsics,
-        mount: CameraMount::nadir(p.lever_arm.into()),
+        mount: opts.mount.unwrap_or_else(|| CameraMount::nadir(p.lever_arm.into())),
         sonar_mount: SonarMount::along_optical_axis(p.sonar_offset.into(), p.sonar_cone_deg.to_radians()),
         features: FeatureSetParams {
             max_features: p.max_features,
@@ -312,7 +321,7 @@ impl Hil {
         let world = Rc::new(World {
             traj,
             scene: Scene::new(ground, slabs, s.texture.contrast as f32),
-            mount: cfg.mount,
+            mount: s.true_mount(),
             sonar_offset_cam: s.pipeline.sonar_offset.into(),
             sonar_cone: s.pipeline.sonar_cone_deg.to_radians(),
         });
@@ -360,6 +369,7 @@ impl Hil {
             duration_s,
             notes,
             stamp_hook: None,
+            step_hook: None,
             cfg,
             sonar_fault,
         })
@@ -433,6 +443,9 @@ impl Hil {
                 index: &mut frame_index,
             });
             self.autopilot.read_incoming(now);
+            if let Some(h) = self.step_hook.as_mut() {
+                h(&self.runtime, out.as_ref());
+            }
             if v0.is_none() && self.runtime.history().last_imu_us().is_some() {
                 let t = self.runtime.history().last_imu_us().unwrap_or(0);
                 let v_int = self.runtime.history().v_int_at(t).unwrap_or_else(Vector3::zeros);

@@ -57,6 +57,20 @@ pub struct Plan {
     pub final_hold_s: f64,
     /// Gentle sinusoidal wander added everywhere (amplitude m, period s).
     pub wander: Option<(f64, f64)>,
+    /// Attitude rocking on top of the flown attitude, as a drone turned by
+    /// hand or a pilot's stick work: per body axis.
+    pub rock: Option<Rock>,
+}
+
+/// Sinusoidal roll, pitch and yaw added to the attitude (body axes), faded
+/// in and out over the first and last second. The position is untouched:
+/// the IMU's point moves as planned, the camera swings around it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rock {
+    /// Amplitude per axis (roll, pitch, yaw), radians.
+    pub amplitude: [f64; 3],
+    /// Period per axis, seconds.
+    pub period: [f64; 3],
 }
 
 #[derive(Debug, Clone)]
@@ -152,10 +166,10 @@ impl Trajectory {
                 *pk += Vector3::new((w * t).sin(), (0.7 * w * t).cos() - 1.0, 0.3 * (1.3 * w * t).sin()) * amp;
             }
         }
-        Self::derive(p, yaw)
+        Self::derive(p, yaw, plan.rock)
     }
 
-    fn derive(p: Vec<Vector3<f64>>, yaw: Vec<f64>) -> Self {
+    fn derive(p: Vec<Vector3<f64>>, yaw: Vec<f64>, rock: Option<Rock>) -> Self {
         let n = p.len();
         let diff = |x: &[Vector3<f64>], k: usize| -> Vector3<f64> {
             let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
@@ -172,7 +186,19 @@ impl Trajectory {
                 let yb = zb.cross(&xc).normalize();
                 let xb = yb.cross(&zb);
                 let m = nalgebra::Matrix3::from_columns(&[xb, yb, zb]);
-                UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
+                let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m));
+                match rock {
+                    Some(r) => {
+                        let t = k as f64 * DT;
+                        let total = (n - 1) as f64 * DT;
+                        let fade = smooth_step(t.min(total - t).max(0.0));
+                        let ang = |i: usize| {
+                            fade * r.amplitude[i] * (2.0 * PI * t / r.period[i].max(0.1) + 0.7 * i as f64).sin()
+                        };
+                        q * UnitQuaternion::from_euler_angles(ang(0), ang(1), ang(2))
+                    }
+                    None => q,
+                }
             })
             .collect();
         let w: Vec<_> = (0..n)
@@ -235,6 +261,7 @@ mod tests {
             initial_hold_s: 1.0,
             final_hold_s: 1.0,
             wander: None,
+            rock: None,
         }
     }
 
@@ -263,5 +290,26 @@ mod tests {
         assert!(acc.a_ned.x > 0.5);
         let (_, pitch, _) = acc.q.euler_angles();
         assert!(pitch < -0.02, "pitch {pitch}");
+    }
+
+    #[test]
+    fn rocking_turns_about_every_axis_and_keeps_the_position() {
+        let rock = Rock { amplitude: [0.1, 0.15, 0.2], period: [2.0, 2.6, 3.1] };
+        let plain = Trajectory::from_plan(&Plan { legs: vec![], final_hold_s: 8.0, ..plan() });
+        let rocked = Trajectory::from_plan(&Plan { legs: vec![], final_hold_s: 8.0, rock: Some(rock), ..plan() });
+        let mut peak = Vector3::<f64>::zeros();
+        for k in 0..400 {
+            let t = 1.5 + k as f64 * 0.015;
+            let (a, b) = (plain.at(t), rocked.at(t));
+            assert!((a.p_ned - b.p_ned).norm() < 1e-12);
+            peak = peak.zip_map(&b.omega_body, |p, w| p.max(w.abs()));
+            // The rates are the attitude's derivative.
+            let dq = rocked.at(t - 1e-3).q.inverse() * rocked.at(t + 1e-3).q;
+            assert!((dq.scaled_axis() / 2e-3 - b.omega_body).norm() < 0.02, "t={t}");
+        }
+        for (i, p) in peak.iter().enumerate() {
+            let expect = rock.amplitude[i] * 2.0 * PI / rock.period[i];
+            assert!(*p > 0.7 * expect && *p < 1.4 * expect, "axis {i}: {p} vs {expect}");
+        }
     }
 }

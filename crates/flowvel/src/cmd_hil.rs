@@ -56,7 +56,7 @@ pub struct HilArgs {
     pub quiet: bool,
 }
 
-fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
+pub fn progress_bar(quiet: bool, label: &str) -> ProgressBar {
     if quiet || !std::io::stderr().is_terminal() {
         return ProgressBar::hidden();
     }
@@ -197,6 +197,7 @@ pub fn run(a: &HilArgs) -> Result<()> {
         reject: a.reject,
         rs_compensation: a.rs_compensation,
         duration_s: a.duration,
+        mount: None,
     };
     if let Some(d) = a.duration {
         anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
