@@ -9,6 +9,7 @@
 //! the clock also advances by the measured compute time times `cpu_scale`.
 
 pub mod ardupilot;
+pub mod calib;
 pub mod devices;
 pub mod scenario;
 pub mod scene;

@@ -10,6 +10,7 @@
 
 pub mod filter;
 pub mod height;
+pub mod mount_cal;
 pub mod pipeline;
 pub mod publish;
 pub mod state;
