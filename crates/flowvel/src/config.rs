@@ -9,7 +9,7 @@ use flowvel_mavlink::{Address, LinkConfig, OutputMode};
 use flowvel_runtime::RuntimeConfig;
 use flowvel_vision::features::FeatureSetParams;
 use flowvel_vision::lk::LkParams;
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 /// The documented default file; kept in sync by a test that parses it and
@@ -181,13 +181,38 @@ pub struct MountCfg {
     /// T1: camera origin relative to the IMU, body FRD, m.
     pub lever_arm_m: [f64; 3],
     /// Rotation of the image about the optical axis, degrees: 0 = image top
-    /// towards the nose.
+    /// towards the nose (the camera turned by minus this about body z).
     pub camera_yaw_deg: f64,
+    /// The camera's tilt away from straight down, degrees, right-handed
+    /// about body x (roll) and body y (pitch); `flowvel calibrate mount`
+    /// measures them. The whole rotation is
+    /// `CameraMount::nadir_rotated(T1, [roll, pitch, -camera_yaw])`.
+    pub camera_roll_deg: f64,
+    pub camera_pitch_deg: f64,
 }
 
 impl Default for MountCfg {
     fn default() -> Self {
-        Self { lever_arm_m: [0.05, 0.0, 0.03], camera_yaw_deg: 0.0 }
+        Self { lever_arm_m: [0.05, 0.0, 0.03], camera_yaw_deg: 0.0, camera_roll_deg: 0.0, camera_pitch_deg: 0.0 }
+    }
+}
+
+impl MountCfg {
+    /// The mount these fields describe.
+    pub fn mount(&self) -> CameraMount {
+        let rpy = Vector3::new(self.camera_roll_deg, self.camera_pitch_deg, -self.camera_yaw_deg).map(f64::to_radians);
+        CameraMount::nadir_rotated(Vector3::from(self.lever_arm_m), rpy)
+    }
+
+    /// The fields that describe `m` (inverse of [`MountCfg::mount`]).
+    pub fn from_mount(m: &CameraMount) -> Self {
+        let rpy = m.rotation_from_nadir().map(f64::to_degrees);
+        Self {
+            lever_arm_m: m.lever_body.into(),
+            camera_roll_deg: rpy.x,
+            camera_pitch_deg: rpy.y,
+            camera_yaw_deg: -rpy.z,
+        }
     }
 }
 
@@ -377,6 +402,12 @@ impl Config {
         if self.mount.lever_arm_m.iter().any(|x| !x.is_finite() || x.abs() > 2.0) {
             p.push("mount.lever_arm_m: each component finite, within +-2 m".into());
         }
+        let m = &self.mount;
+        if [m.camera_roll_deg, m.camera_pitch_deg].iter().any(|a| !(a.is_finite() && a.abs() <= 30.0))
+            || !m.camera_yaw_deg.is_finite()
+        {
+            p.push("mount.camera_roll_deg/camera_pitch_deg: finite, within +-30 deg; camera_yaw_deg finite".into());
+        }
         let q = &self.pipeline;
         if q.max_features < 8 || q.max_features > 1000 {
             p.push(format!("pipeline.max_features = {}: 8..1000", q.max_features));
@@ -470,11 +501,7 @@ impl Config {
     pub fn runtime(&self) -> Result<RuntimeConfig> {
         let c = &self.camera;
         let q = &self.pipeline;
-        let mut mount = CameraMount::nadir(Vector3::from(self.mount.lever_arm_m));
-        if self.mount.camera_yaw_deg != 0.0 {
-            let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.mount.camera_yaw_deg.to_radians());
-            mount.r_cam_body = r * mount.r_cam_body;
-        }
+        let mount = self.mount.mount();
         let solve = SolveConfig { max_tilt: q.max_tilt_deg.to_radians(), ..SolveConfig::default() };
         Ok(RuntimeConfig {
             intrinsics: self.intrinsics()?,

@@ -469,15 +469,23 @@ fn value_end(rest: &str) -> usize {
 /// Sets `keys` in the `[camera]` table of a TOML text, line by line so every
 /// comment stays; keys it lacks are added at the end of the table.
 fn set_camera_keys(text: &str, keys: &[(&str, String)]) -> Result<String> {
+    set_table_keys(text, "camera", keys)
+}
+
+/// Sets `keys` in the `[table]` of a TOML text, line by line so every
+/// comment stays; keys it lacks are added at the end of the table, a table
+/// it lacks at the end of the text.
+pub fn set_table_keys(text: &str, table: &str, keys: &[(&str, String)]) -> Result<String> {
     let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
-    let header = lines.iter().position(|l| l.trim() == "[camera]");
+    let head = format!("[{table}]");
+    let header = lines.iter().position(|l| l.trim() == head);
     let start = match header {
         Some(h) => h + 1,
         None => {
             if lines.last().is_some_and(|l| !l.trim().is_empty()) {
                 lines.push(String::new());
             }
-            lines.push("[camera]".into());
+            lines.push(head.clone());
             lines.len()
         }
     };
@@ -496,7 +504,7 @@ fn set_camera_keys(text: &str, keys: &[(&str, String)]) -> Result<String> {
                 let old = &rest[..value_end(rest)];
                 ensure!(
                     old.matches('[').count() == old.matches(']').count(),
-                    "camera.{key} spans several lines; make it one line to let --write set it"
+                    "{table}.{key} spans several lines; make it one line to let --write set it"
                 );
                 let comment = &rest[value_end(rest)..];
                 let lead = &line[..eq];

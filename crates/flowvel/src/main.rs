@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 
 mod board;
 mod camera;
+mod cmd_calibrate;
 mod cmd_capture;
 mod cmd_doctor;
 mod cmd_hil;
@@ -58,6 +59,8 @@ enum Command {
     Capture(cmd_capture::CaptureArgs),
     /// Validate a configuration file, or print the documented default.
     Config(ConfigArgs),
+    /// Calibrate the camera's mount (T1 and rotation) from a flight with rotations.
+    Calibrate(cmd_calibrate::CalibrateArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -119,6 +122,7 @@ fn main() -> ExitCode {
         Command::Config(a) => config_cmd(a),
         Command::Run(a) => cmd_run::run(a),
         Command::Capture(a) => cmd_capture::run(a),
+        Command::Calibrate(a) => cmd_calibrate::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
