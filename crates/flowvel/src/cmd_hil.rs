@@ -18,7 +18,7 @@ use crate::plot::{save_figure, Format, HistPanel, LinePanel, Panel, Series, COLO
 #[derive(Debug, Args)]
 pub struct HilArgs {
     /// Built-in scenario (square, canyon, fast, hover-drift, dash200, faults,
-    /// movers, roof, lowtex; see scenarios/README.md) or a TOML file.
+    /// movers, roof, lowtex, mountcal, mountcal-level; see scenarios/README.md) or a TOML file.
     #[arg(long, default_value = "square")]
     pub scenario: String,
     /// Write the JSON summary here.
