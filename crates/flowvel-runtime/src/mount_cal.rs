@@ -643,8 +643,9 @@ pub fn calibrate(obs: &[MountObs], nominal: &CameraMount, cfg: &CalConfig) -> Re
     }
     let RotationFit { r_cam_body: r, gyro_bias: bias, cov: cov_c, rms: rate_rms, frames: frames_rotation } =
         fit_rotation(obs, &nominal.r_cam_body, cfg)?;
-    // delta in C to body axes: R exp(d_c^) = exp(d_b^) R with d_b = R^T d_c ...
-    // the camera's rotation in body is the inverse, so the sigmas are the same.
+    // The small rotation delta_c (C axes) in body axes: exp(delta_c^) R =
+    // R exp((R^T delta_c)^), so cov_b = R^T cov_c R (its sign, the camera's
+    // rotation in body being the inverse, does not change the sigmas).
     let rb = r.inverse().to_rotation_matrix().into_inner();
     let cov_b = rb * cov_c * rb.transpose();
     let rot_sigma = [0, 1, 2].map(|k| cov_b[(k, k)].max(0.0).sqrt().to_degrees());
@@ -824,8 +825,8 @@ mod tests {
         let obs = synthetic(&truth, |_| Vector3::new(0.0, 0.0, 0.01), 120);
         let e = calibrate(&obs, &truth, &CalConfig::default()).unwrap_err().to_string();
         assert!(e.contains("not enough rotation") && e.contains("roll, pitch, yaw"), "{e}");
-        // Yaw alone: the rotation about yaw carries no information on the
-        // camera's yaw, and only two axes of the rotation... refused too.
+        // Yaw alone shows the camera's yaw axis but not its rotation about
+        // it, nor T1 along z: refused too, naming the missing axes.
         let obs = synthetic(&truth, |t| Vector3::new(0.0, 0.0, 0.5 * (2.0 * t).cos()), 120);
         let e = calibrate(&obs, &truth, &CalConfig::default()).unwrap_err().to_string();
         assert!(e.contains("missing: roll, pitch"), "{e}");
