@@ -304,13 +304,28 @@ impl FrameSource for ReplayFrames<'_> {
     }
 }
 
+/// The loop as a replay runs it.
+pub type ReplayRuntime = Runtime<SimClock, RecTransport<MemEnd>, RecI2c<ReplaySonar>>;
+
 /// Replays `rec` through the loop configured by `cfg` (its timing is set to
 /// deterministic here); `progress(fraction)` about 100 times.
 pub fn replay(
     rec: &Recording,
+    cfg: RuntimeConfig,
+    opts: &ReplayOptions,
+    progress: &mut dyn FnMut(f64),
+) -> Result<FlightLog, HilError> {
+    replay_observing(rec, cfg, opts, progress, &mut |_, _| {})
+}
+
+/// [`replay`], with `on_step` seeing the loop after every step (the mount
+/// calibration collects its observations there).
+pub fn replay_observing(
+    rec: &Recording,
     mut cfg: RuntimeConfig,
     opts: &ReplayOptions,
     progress: &mut dyn FnMut(f64),
+    on_step: &mut dyn FnMut(&ReplayRuntime, Option<&FrameOutcome>),
 ) -> Result<FlightLog, HilError> {
     const STEP_US: u64 = 1000;
     cfg.timing = flowvel_runtime::Timing::Free;
@@ -338,7 +353,7 @@ pub fn replay(
         };
         MaxSonar::new(RecI2c::new(dev, recorder.clone()), flowvel_sonar::DEFAULT_ADDRESS, 0)
     });
-    let mut rt: Runtime<SimClock, RecTransport<MemEnd>, RecI2c<ReplaySonar>> =
+    let mut rt: ReplayRuntime =
         Runtime::new(cfg.clone(), clock.clone(), RecTransport::new(our_end, recorder.clone()), sonar)?;
     let raw = matches!(rec.link, LinkInput::Raw(_));
     let mut ap = ReplayAutopilot {
@@ -402,6 +417,7 @@ pub fn replay(
             estimates += 1;
         }
         ap.read_incoming(now, !raw);
+        on_step(&rt, out.as_ref());
         scorer.after_step(&rt, now, out, &|t| {
             truth(t).map(|s| (Vector3::from(s.v_ned), if s.p_ned[2].is_finite() { -s.p_ned[2] } else { f64::NAN }))
         });

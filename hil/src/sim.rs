@@ -69,6 +69,9 @@ pub struct HilOptions {
     pub duration_s: Option<f64>,
     /// Record the flight to an MCAP file.
     pub record: Option<RecordOptions>,
+    /// Overrides the configured mount the loop uses (e.g. a calibrated
+    /// one); the world keeps the scenario's true mount.
+    pub mount: Option<CameraMount>,
 }
 
 /// One published estimate against the truth.
@@ -197,6 +200,9 @@ pub struct Hil {
     /// Called with each frame's index and exposure stamp before the loop
     /// sees it: tests mis-stamp frames through it.
     pub stamp_hook: Option<StampHook>,
+    /// Called after every step of the loop with what it returned: a
+    /// driver collects per-frame observations through it (mount calibration).
+    pub step_hook: Option<StepHook>,
     /// The loop's configuration, to start it again after a `restart` fault.
     cfg: RuntimeConfig,
     sonar_fault: Rc<Cell<SonarFault>>,
@@ -221,6 +227,9 @@ fn sim_sonar(
 
 /// See [`Hil::stamp_hook`].
 pub type StampHook = Box<dyn FnMut(u64, &mut Micros)>;
+
+/// See [`Hil::step_hook`].
+pub type StepHook = Box<dyn FnMut(&SimRuntime, Option<&FrameOutcome>)>;
 
 /// The camera as the loop sees it, with the stamp hook applied.
 struct Hooked<'a> {
@@ -300,7 +309,7 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
     let reject = opts.reject.unwrap_or(p.reject);
     Ok(RuntimeConfig {
         intrinsics,
-        mount: CameraMount::nadir(p.lever_arm.into()),
+        mount: opts.mount.unwrap_or_else(|| CameraMount::nadir(p.lever_arm.into())),
         sonar_mount: SonarMount::along_optical_axis(p.sonar_offset.into(), p.sonar_cone_deg.to_radians()),
         features: FeatureSetParams {
             max_features: p.max_features,
@@ -378,7 +387,7 @@ impl Hil {
         let world = Rc::new(World {
             traj,
             scene: Scene::new(ground, slabs, s.texture.contrast as f32),
-            mount: cfg.mount,
+            mount: s.true_mount(),
             sonar_offset_cam: s.pipeline.sonar_offset.into(),
             sonar_cone: s.pipeline.sonar_cone_deg.to_radians(),
         });
@@ -431,6 +440,7 @@ impl Hil {
             duration_s,
             notes,
             stamp_hook: None,
+            step_hook: None,
             cfg,
             sonar_fault,
             recorder,
@@ -523,6 +533,9 @@ impl Hil {
                 }
             }
             self.autopilot.read_incoming(now);
+            if let Some(h) = self.step_hook.as_mut() {
+                h(&self.runtime, out.as_ref());
+            }
             let world = &self.world;
             scorer.after_step(&self.runtime, now, out, &|t| {
                 let tr = world.truth(t);

@@ -19,7 +19,7 @@ use crate::recording::{print_recording, RecordArgs};
 #[derive(Debug, Args)]
 pub struct HilArgs {
     /// Built-in scenario (square, canyon, fast, hover-drift, dash200, faults,
-    /// movers, roof, lowtex; see scenarios/README.md) or a TOML file.
+    /// movers, roof, lowtex, mountcal, mountcal-level; see scenarios/README.md) or a TOML file.
     #[arg(long, default_value = "square")]
     pub scenario: String,
     /// Write the JSON summary here.
@@ -201,6 +201,7 @@ pub fn run(a: &HilArgs) -> Result<()> {
         rs_compensation: a.rs_compensation,
         duration_s: a.duration,
         record: a.record.options(),
+        mount: None,
     };
     if let Some(d) = a.duration {
         anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");

@@ -78,7 +78,7 @@ fn apply_sets(mut text: String, sets: &[String]) -> Result<String> {
 }
 
 /// The loop a recording asks for, with the command line's changes.
-fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>)> {
+pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>)> {
     let meta = |k: &str| rec.metadata.get(k).cloned();
     match meta("source").as_deref() {
         Some("hil") => {
@@ -108,12 +108,13 @@ fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option
     }
 }
 
+/// A recording from an MCAP file or a folder.
+pub fn read_input(p: &std::path::Path) -> Result<Recording> {
+    Ok(if p.is_dir() { flowvel_record::folder::read(p)? } else { flowvel_record::read::read_mcap(p)? })
+}
+
 pub fn run(a: &ReplayArgs) -> Result<()> {
-    let rec = if a.input.is_dir() {
-        flowvel_record::folder::read(&a.input)?
-    } else {
-        flowvel_record::read::read_mcap(&a.input)?
-    };
+    let rec = read_input(&a.input)?;
     let (cfg, scenario) = loop_config(&rec, a)?;
     if let Some(dir) = &a.export_folder {
         let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));

@@ -66,3 +66,29 @@ fn record_replay_and_change_a_parameter() {
     assert!(!String::from_utf8_lossy(&bad.stderr).contains("panicked"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The mount calibration reads a recording: `hil --record` of the perturbed
+/// `mountcal` flight, then `calibrate mount FILE` recovers the true mount
+/// from it (issue 15: <= 5 mm, <= 0.3 deg).
+#[test]
+fn calibrate_mount_from_a_recording() {
+    let dir = std::env::temp_dir().join(format!("flowvel-cal-rec-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let hil = flowvel(&["hil", "--scenario", "mountcal", "--duration", "12", "--quiet", "--record", &p("m.mcap")]);
+    assert!(hil.status.success(), "{}", String::from_utf8_lossy(&hil.stderr));
+    let cal = flowvel(&["calibrate", "mount", &p("m.mcap"), "--quiet", "--json", &p("cal.json")]);
+    assert!(cal.status.success(), "{}", String::from_utf8_lossy(&cal.stderr));
+    let j = json(&dir.join("cal.json"));
+    let (c, t) = (&j["calibrated"], &j["truth"]);
+    for k in 0..3 {
+        let e = (c["lever_arm_m"][k].as_f64().unwrap() - t["lever_arm_m"][k].as_f64().unwrap()).abs();
+        assert!(e <= 0.005, "T1[{k}] off by {e} m");
+    }
+    for k in ["camera_roll_deg", "camera_pitch_deg", "camera_yaw_deg"] {
+        let e = (c[k].as_f64().unwrap() - t[k].as_f64().unwrap()).abs();
+        assert!(e <= 0.3, "{k} off by {e} deg");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
