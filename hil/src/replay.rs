@@ -401,7 +401,7 @@ pub fn replay_observing(
         let mut grab = Grab { inner: &mut frames, want: snapshot.is_none() && now >= end_us / 2, got: None };
         let out = rt.step(&mut RecFrames { inner: &mut grab, rec: r });
         let got = grab.got.take();
-        if let (Some(o), None) = (&out, &snapshot) {
+        if let (Some(o @ FrameOutcome::Fix { .. }), None) = (&out, &snapshot) {
             snapshot = Snapshot::take(got, &rt, o, now);
         }
         if let (Some(r), Some(o)) = (r, &out) {
@@ -480,6 +480,7 @@ pub fn replay_observing(
         width: cfg.intrinsics.width,
         recording,
         snapshot,
+        source: format!("replay of {}", rec.source),
         scenario,
     })
 }

@@ -133,6 +133,8 @@ pub struct FlightLog {
     pub recording: Option<RecordReport>,
     /// One frame from the middle of the flight with its tracks, for the report.
     pub snapshot: Option<Snapshot>,
+    /// "HIL flight" or "replay of FILE".
+    pub source: String,
 }
 
 /// A frame and what the loop made of its features.
@@ -522,7 +524,8 @@ impl Hil {
             };
             let out = self.runtime.step(&mut RecFrames { inner: &mut grab, rec });
             let got = grab.got.take();
-            if let (Some(o), None) = (&out, &snapshot) {
+            // A frame with a fix: its tracks say what the solve used.
+            if let (Some(o @ FrameOutcome::Fix { .. }), None) = (&out, &snapshot) {
                 snapshot = Snapshot::take(got, &self.runtime, o, now);
             }
             if let (Some(r), Some(o)) = (rec, &out) {
@@ -579,6 +582,7 @@ impl Hil {
             width: s.camera.width,
             recording,
             snapshot,
+            source: "HIL flight".into(),
             scenario: self.scenario,
         }
     }

@@ -18,6 +18,8 @@
 //! bytes on the writer thread, for looking at.
 
 pub mod folder;
+#[cfg(feature = "live")]
+mod live;
 pub mod read;
 mod taps;
 mod writer;
@@ -61,7 +63,10 @@ pub const METADATA: &str = "flowvel";
 /// How to record.
 #[derive(Debug, Clone)]
 pub struct RecordOptions {
-    pub path: PathBuf,
+    /// The MCAP file (`None`: live view only).
+    pub path: Option<PathBuf>,
+    /// Serve the channels to the Foxglove app here (feature `live`).
+    pub live: Option<std::net::SocketAddr>,
     /// Record every Nth frame's image (1: all, which `flowvel replay`
     /// needs; 0: none).
     pub frame_every: u32,
@@ -73,7 +78,12 @@ pub struct RecordOptions {
 
 impl RecordOptions {
     pub fn new(path: impl Into<PathBuf>) -> Self {
-        Self { path: path.into(), frame_every: 1, queue: 4096, image_buffers: 16 }
+        Self { path: Some(path.into()), live: None, frame_every: 1, queue: 4096, image_buffers: 16 }
+    }
+
+    /// The live view alone, no file.
+    pub fn live(addr: std::net::SocketAddr) -> Self {
+        Self { path: None, live: Some(addr), frame_every: 1, queue: 4096, image_buffers: 16 }
     }
 }
 
@@ -97,6 +107,8 @@ pub enum PointKind {
     Rejected,
     /// Lost by the tracker.
     Lost,
+    /// Tracked, on a frame that did not reach the solve (no fix).
+    Tracked,
 }
 
 /// The truth of a simulated flight at one instant.
@@ -145,7 +157,11 @@ where
 {
     out.clear();
     for tr in rt.features().tracks() {
-        let kind = if tr.status.is_tracked() { PointKind::Inlier } else { PointKind::Lost };
+        let kind = match (tr.status.is_tracked(), fixed) {
+            (false, _) => PointKind::Lost,
+            (true, true) => PointKind::Inlier,
+            (true, false) => PointKind::Tracked,
+        };
         out.push(TrackPoint { prev: tr.prev, next: tr.next, kind });
     }
     // Only a fixed frame's solve speaks for this frame's tracks.
@@ -205,6 +221,7 @@ pub struct Recorder {
     last_slow_us: Cell<Option<Micros>>,
     shared: Arc<Shared>,
     path: PathBuf,
+    live_addr: Option<std::net::SocketAddr>,
     handle: RefCell<Option<JoinHandle<()>>>,
 }
 
@@ -213,22 +230,29 @@ impl Recorder {
     /// says where the recording comes from: the scenario or the flight
     /// configuration, so a replay can rebuild the same loop.
     pub fn start(opts: &RecordOptions, metadata: &[(&str, String)]) -> Result<Self, RecordError> {
-        let file = std::fs::File::create(&opts.path)
-            .map_err(|e| RecordError::Open(opts.path.display().to_string(), e.to_string()))?;
+        let name = opts.path.as_ref().map_or_else(|| "live view".to_string(), |p| p.display().to_string());
+        let file = match &opts.path {
+            Some(p) => Some(std::fs::File::create(p).map_err(|e| RecordError::Open(name.clone(), e.to_string()))?),
+            None => None,
+        };
         let shared = Arc::new(Shared::default());
         let (tx, rx) = mpsc::sync_channel(opts.queue.max(16));
         let (pool_tx, pool) = mpsc::sync_channel(opts.image_buffers.max(1) + 1);
         let (point_pool_tx, point_pool) = mpsc::sync_channel(opts.image_buffers.max(1) + 1);
+        let mut live_addr = None;
         // A file that opens but cannot take the header (a full disk) is a
         // recorder stopped at once, with its reason: the flight goes on.
         let handle = match writer::Writer::new(file, shared.clone(), pool_tx, point_pool_tx) {
             Ok(mut w) => {
+                if let Some(addr) = opts.live {
+                    live_addr = Some(w.serve(addr).map_err(|e| RecordError::Open(addr.to_string(), e))?);
+                }
                 w.metadata(metadata);
                 Some(
                     std::thread::Builder::new()
                         .name("flowvel-recorder".into())
                         .spawn(move || w.run(rx))
-                        .map_err(|e| RecordError::Open(opts.path.display().to_string(), e.to_string()))?,
+                        .map_err(|e| RecordError::Open(name.clone(), e.to_string()))?,
                 )
             }
             Err(e) => {
@@ -251,7 +275,8 @@ impl Recorder {
             dropped: Cell::new(0),
             last_slow_us: Cell::new(None),
             shared,
-            path: opts.path.clone(),
+            path: opts.path.clone().unwrap_or_default(),
+            live_addr,
             handle: RefCell::new(handle),
         })
     }
@@ -424,6 +449,11 @@ impl Recorder {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Where the live view listens, if it does.
+    pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
+        self.live_addr
     }
 }
 

@@ -50,6 +50,10 @@ pub(crate) struct Writer {
     rx_parser: Parser,
     tx_parser: Parser,
     scratch: Vec<u8>,
+    #[cfg(feature = "live")]
+    live: Option<crate::live::Live>,
+    #[cfg(feature = "live")]
+    last_poll: Option<std::time::Instant>,
 }
 
 /// An MCAP error with the system's reason ("No space left on device").
@@ -74,21 +78,29 @@ fn b64(d: &[u8]) -> String {
 
 impl Writer {
     pub fn new(
-        file: File,
+        file: Option<File>,
         shared: Arc<Shared>,
         pool: SyncSender<Vec<u8>>,
         point_pool: SyncSender<Vec<TrackPoint>>,
     ) -> Result<Self, String> {
-        let opts = mcap::WriteOptions::new().compression(None).profile("").library("flowvel");
-        let mut w = opts.create(BufWriter::with_capacity(1 << 20, file)).map_err(|e| chain(&e))?;
         let mut channels = BTreeMap::new();
-        for &(topic, name, schema) in CHANNELS {
-            let sid = w.add_schema(name, "jsonschema", schema.as_bytes()).map_err(|e| chain(&e))?;
-            let cid = w.add_channel(sid, topic, "json", &BTreeMap::new()).map_err(|e| chain(&e))?;
-            channels.insert(topic, cid);
+        let mut w = None;
+        if let Some(file) = file {
+            let opts = mcap::WriteOptions::new().compression(None).profile("").library("flowvel");
+            let mut m = opts.create(BufWriter::with_capacity(1 << 20, file)).map_err(|e| chain(&e))?;
+            for &(topic, name, schema) in CHANNELS {
+                let sid = m.add_schema(name, "jsonschema", schema.as_bytes()).map_err(|e| chain(&e))?;
+                let cid = m.add_channel(sid, topic, "json", &BTreeMap::new()).map_err(|e| chain(&e))?;
+                channels.insert(topic, cid);
+            }
+            w = Some(m);
+        } else {
+            for (k, &(topic, _, _)) in CHANNELS.iter().enumerate() {
+                channels.insert(topic, k as u16 + 1);
+            }
         }
         Ok(Self {
-            mcap: Some(w),
+            mcap: w,
             channels,
             seq: 0,
             shared,
@@ -97,7 +109,26 @@ impl Writer {
             rx_parser: Parser::new(),
             tx_parser: Parser::new(),
             scratch: Vec::new(),
+            #[cfg(feature = "live")]
+            live: None,
+            #[cfg(feature = "live")]
+            last_poll: None,
         })
+    }
+
+    /// Starts the live view; returns the address it listens on.
+    #[cfg(feature = "live")]
+    pub fn serve(&mut self, addr: std::net::SocketAddr) -> Result<std::net::SocketAddr, String> {
+        let chans = CHANNELS.iter().filter_map(|&(t, n, sc)| self.channels.get(t).map(|&id| (t, id, n, sc))).collect();
+        let live = crate::live::Live::bind(addr, chans)?;
+        let local = live.local_addr().unwrap_or(addr);
+        self.live = Some(live);
+        Ok(local)
+    }
+
+    #[cfg(not(feature = "live"))]
+    pub fn serve(&mut self, _addr: std::net::SocketAddr) -> Result<std::net::SocketAddr, String> {
+        Err("this build has no live view (cargo feature `live`)".into())
     }
 
     pub fn metadata(&mut self, pairs: &[(&str, String)]) {
@@ -129,6 +160,15 @@ impl Writer {
 
     fn put_bytes(&mut self, topic: &'static str, t_us: Micros, data: &[u8]) {
         let Some(&channel_id) = self.channels.get(topic) else { return };
+        #[cfg(feature = "live")]
+        if let Some(live) = self.live.as_mut() {
+            let now = std::time::Instant::now();
+            if self.last_poll.is_none_or(|t| now.duration_since(t).as_millis() >= 20) {
+                self.last_poll = Some(now);
+                live.poll();
+            }
+            live.publish(channel_id, topic == topic::IMAGE, t_us * 1000, data);
+        }
         let Some(w) = self.mcap.as_mut() else { return };
         self.seq = self.seq.wrapping_add(1);
         let header = mcap::records::MessageHeader {
@@ -345,7 +385,8 @@ fn sent(m: &MavMessage) -> Value {
 }
 
 /// Tracks as Foxglove draws them over the image: a line from where each
-/// point was to where it is, green used, red rejected, grey lost.
+/// point was to where it is, green used, red rejected, grey lost, blue
+/// tracked on a frame without a fix.
 fn annotations(stamp_us: Micros, points: &[TrackPoint]) -> Value {
     let ts = stamp(stamp_us);
     let group = |kind: PointKind, rgb: [f64; 3]| {
@@ -373,5 +414,6 @@ fn annotations(stamp_us: Micros, points: &[TrackPoint]) -> Value {
     all.extend(group(PointKind::Inlier, [0.1, 0.9, 0.2]));
     all.extend(group(PointKind::Rejected, [0.95, 0.15, 0.1]));
     all.extend(group(PointKind::Lost, [0.6, 0.6, 0.6]));
+    all.extend(group(PointKind::Tracked, [0.2, 0.5, 1.0]));
     json!({ "circles": [], "points": all, "texts": [] })
 }

@@ -324,7 +324,12 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
     html.push_str("<!doctype html><html><head><meta charset=\"utf-8\"><title>flowvel HIL: ");
     html.push_str(&escape(&s.scenario));
     html.push_str("</title><style>body{font-family:sans-serif;max-width:1100px;margin:auto}td,th{padding:2px 10px;text-align:right}img,svg{max-width:100%;height:auto}</style></head><body>");
-    html.push_str(&format!("<h1>HIL flight: {}</h1><p>{}</p>", escape(&s.scenario), escape(&log.scenario.description)));
+    html.push_str(&format!(
+        "<h1>{}: {}</h1><p>{}</p>",
+        escape(&log.source),
+        escape(&s.scenario),
+        escape(&log.scenario.description)
+    ));
     html.push_str(&format!(
         "<p>{:.1} s, {} frames exposed, {} fixes ({:.1} %), {} dropped, {} overruns; {}.</p>",
         s.duration_s,
@@ -410,6 +415,7 @@ fn snapshot_svg(snap: &flowvel_hil::sim::Snapshot) -> Result<String> {
         let c = match p.kind {
             PointKind::Inlier => "#1ee632",
             PointKind::Rejected => "#f2261a",
+            PointKind::Tracked => "#3380ff",
             // Where a lost feature was: the tracker's last guess means nothing.
             PointKind::Lost => {
                 let _ =

@@ -17,19 +17,32 @@ pub struct RecordArgs {
     /// 0: none).
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub record_frames: u32,
+    /// Serve the same channels to the Foxglove app (Open connection >
+    /// Foxglove WebSocket, ws://ADDR) while running; localhost:8765 unless an
+    /// address is given. Bounded rate, never blocks the loop (feature `live`).
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765", value_name = "ADDR")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 impl RecordArgs {
     pub fn options(&self) -> Option<flowvel_record::RecordOptions> {
-        self.record.as_ref().map(|p| flowvel_record::RecordOptions {
+        if self.record.is_none() && self.live.is_none() {
+            return None;
+        }
+        Some(flowvel_record::RecordOptions {
+            path: self.record.clone(),
+            live: self.live,
             frame_every: self.record_frames,
-            ..flowvel_record::RecordOptions::new(p)
+            ..flowvel_record::RecordOptions::new("")
         })
     }
 }
 
 /// One line on what the recorder wrote.
 pub fn print_recording(r: &flowvel_record::RecordReport) {
+    if r.path.is_empty() {
+        return; // live view only
+    }
     println!(
         "recording: {} ({} messages, {:.1} MB, {} dropped{})",
         r.path,

@@ -1,4 +1,5 @@
-//! `flowvel hil --report`: a self-contained page with the SVG plots inline,
+//! `flowvel hil --report`: a self-contained page with the SVG plots (and a
+//! frame with its tracks) inline,
 //! written with no font (the font loader is pointed at nothing).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -18,8 +19,11 @@ fn report_embeds_svg_plots_and_needs_no_font() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(!stdout.contains("note:"), "no fallback: {stdout}");
     let html = std::fs::read_to_string(dir.join("index.html")).unwrap();
-    assert_eq!(html.matches("<svg ").count(), 4, "four plots inline");
-    assert!(!html.contains("data:image/png"));
+    assert_eq!(html.matches("<svg ").count(), 5, "four plots and the frame with its tracks inline");
+    // The only raster is the camera frame, inside its SVG under the tracks.
+    let frame = std::fs::read_to_string(dir.join("frame.svg")).unwrap();
+    assert!(html.contains(frame.trim()) && frame.contains("data:image/png") && frame.contains("<line "));
+    assert_eq!(html.matches("data:image/png").count(), 1);
     for stem in ["velocity", "error", "timing", "features"] {
         let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
         assert!(html.contains(svg.trim()), "{stem}.svg is inline");
