@@ -191,3 +191,23 @@ fn bad_recordings_end_in_clear_errors() {
     assert_eq!(out.counters.wrong_frame_size, 1);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn png_frames_are_smaller_and_replay_the_same() {
+    let dir = tmp("png");
+    let s = Scenario::load("square").unwrap();
+    let (raw, png) = (dir.join("raw.mcap"), dir.join("png.mcap"));
+    let a = fly_recorded(&s, &raw, 2.0);
+    let opts = HilOptions {
+        duration_s: Some(2.0),
+        record: Some(RecordOptions { png: true, ..RecordOptions::new(&png) }),
+        ..Default::default()
+    };
+    let b = Hil::build(&s, &opts).unwrap().run(&mut |_| {});
+    let (ra, rb) = (a.recording.unwrap(), b.recording.unwrap());
+    println!("2 s of square: raw {} bytes, PNG {} bytes", ra.bytes, rb.bytes);
+    assert!(rb.bytes < ra.bytes * 3 / 4, "PNG {} vs raw {}", rb.bytes, ra.bytes);
+    let (x, y) = (read::read_mcap(&raw).unwrap(), read::read_mcap(&png).unwrap());
+    assert_eq!(x.frames, y.frames, "lossless: the same pixels");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -41,6 +41,8 @@ pub use taps::{RecFrames, RecI2c, RecTransport};
 /// The topics a recording has; `flowvel replay` reads the raw ones.
 pub mod topic {
     pub const IMAGE: &str = "/camera/image";
+    /// The same frames as lossless PNG (`RecordOptions::png`).
+    pub const IMAGE_PNG: &str = "/camera/image/compressed";
     pub const ANNOTATIONS: &str = "/camera/annotations";
     pub const MAVLINK_RX: &str = "/mavlink/rx";
     pub const MAVLINK_TX: &str = "/mavlink/tx";
@@ -74,16 +76,19 @@ pub struct RecordOptions {
     pub queue: usize,
     /// Image buffers in flight (each one frame).
     pub image_buffers: usize,
+    /// Frames as lossless PNG (`foxglove.CompressedImage` on
+    /// `/camera/image/compressed`, encoded on the writer thread) instead of raw.
+    pub png: bool,
 }
 
 impl RecordOptions {
     pub fn new(path: impl Into<PathBuf>) -> Self {
-        Self { path: Some(path.into()), live: None, frame_every: 1, queue: 4096, image_buffers: 16 }
+        Self { path: Some(path.into()), live: None, frame_every: 1, queue: 4096, image_buffers: 16, png: false }
     }
 
     /// The live view alone, no file.
     pub fn live(addr: std::net::SocketAddr) -> Self {
-        Self { path: None, live: Some(addr), frame_every: 1, queue: 4096, image_buffers: 16 }
+        Self { path: None, live: Some(addr), frame_every: 1, queue: 4096, image_buffers: 16, png: false }
     }
 }
 
@@ -141,7 +146,7 @@ pub(crate) enum Record {
     Annotations { t: Micros, stamp_us: Micros, points: Vec<TrackPoint> },
     Frame { t: Micros, f: FrameFigures },
     Estimate { t: Micros, e: Estimate },
-    Counters { t: Micros, c: Counters },
+    Counters { t: Micros, c: Counters, f: flowvel_runtime::FilterStats },
     Health { t: Micros, h: Health },
     Truth { t: Micros, s: TruthSample },
 }
@@ -244,6 +249,7 @@ impl Recorder {
         // recorder stopped at once, with its reason: the flight goes on.
         let handle = match writer::Writer::new(file, shared.clone(), pool_tx, point_pool_tx) {
             Ok(mut w) => {
+                w.png = opts.png;
                 if let Some(addr) = opts.live {
                     live_addr = Some(w.serve(addr).map_err(|e| RecordError::Open(addr.to_string(), e))?);
                 }
@@ -418,7 +424,7 @@ impl Recorder {
             return;
         }
         self.last_slow_us.set(Some(t));
-        self.send(Record::Counters { t, c: rt.counters });
+        self.send(Record::Counters { t, c: rt.counters, f: rt.filter().stats });
         self.send(Record::Health { t, h: rt.health() });
     }
 

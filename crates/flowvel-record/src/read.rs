@@ -165,7 +165,8 @@ pub fn read_mcap(path: &Path) -> Result<Recording, RecordError> {
                 format!("message {n} on {topic}: time goes backwards ({} -> {t_us} us)", prev.unwrap_or(0)),
             ));
         }
-        let wants = [topic::IMAGE, topic::MAVLINK_RX, topic::SONAR_I2C, topic::TRUTH, topic::ESTIMATE];
+        let wants =
+            [topic::IMAGE, topic::IMAGE_PNG, topic::MAVLINK_RX, topic::SONAR_I2C, topic::TRUTH, topic::ESTIMATE];
         if !wants.contains(&topic) {
             continue;
         }
@@ -173,13 +174,18 @@ pub fn read_mcap(path: &Path) -> Result<Recording, RecordError> {
             serde_json::from_slice(&m.data).map_err(|e| bad(path, format!("message {n} on {topic}: {e}")))?;
         let broken = || bad(path, format!("message {n} on {topic}: missing or malformed fields"));
         match topic {
-            topic::IMAGE => {
+            topic::IMAGE | topic::IMAGE_PNG => {
                 let width = field_u64(&v, "width").ok_or_else(broken)? as u32;
                 let height = field_u64(&v, "height").ok_or_else(broken)? as u32;
-                let data = bytes(&v, "data").ok_or_else(broken)?;
-                if v.get("encoding").and_then(Value::as_str) != Some("mono8")
-                    || data.len() != width as usize * height as usize
-                {
+                let mut data = bytes(&v, "data").ok_or_else(broken)?;
+                if topic == topic::IMAGE_PNG {
+                    let img = flowvel_vision::io::decode_gray(&data)
+                        .map_err(|e| bad(path, format!("message {n} on {topic}: {e}")))?;
+                    data = img.data;
+                } else if v.get("encoding").and_then(Value::as_str) != Some("mono8") {
+                    data.clear();
+                }
+                if data.len() != width as usize * height as usize {
                     return Err(bad(path, format!("message {n} on {topic}: not a mono8 {width}x{height} image")));
                 }
                 frames.push(RecFrame {

@@ -22,9 +22,13 @@ const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","
 /// Foxglove's `foxglove.ImageAnnotations` (points only), as a JSON schema.
 const ANNOTATIONS_SCHEMA: &str = r#"{"title":"foxglove.ImageAnnotations","type":"object","properties":{"circles":{"type":"array","items":{"type":"object"}},"points":{"type":"array","items":{"type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"type":{"type":"integer"},"points":{"type":"array","items":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}}},"outline_color":{"type":"object","properties":{"r":{"type":"number"},"g":{"type":"number"},"b":{"type":"number"},"a":{"type":"number"}}},"outline_colors":{"type":"array","items":{"type":"object"}},"fill_color":{"type":"object"},"thickness":{"type":"number"}}}},"texts":{"type":"array","items":{"type":"object"}}}}"#;
 
+/// Foxglove's `foxglove.CompressedImage`, as a JSON schema.
+const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+
 /// (topic, schema name, JSON schema) of every channel.
 const CHANNELS: &[(&str, &str, &str)] = &[
     (topic::IMAGE, "foxglove.RawImage", RAW_IMAGE_SCHEMA),
+    (topic::IMAGE_PNG, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA),
     (topic::ANNOTATIONS, "foxglove.ImageAnnotations", ANNOTATIONS_SCHEMA),
     (topic::MAVLINK_RX, "flowvel.Bytes", r#"{"title":"flowvel.Bytes","type":"object"}"#),
     (topic::MAVLINK_TX, "flowvel.Bytes", r#"{"title":"flowvel.Bytes","type":"object"}"#),
@@ -50,6 +54,9 @@ pub(crate) struct Writer {
     rx_parser: Parser,
     tx_parser: Parser,
     scratch: Vec<u8>,
+    png_buf: Vec<u8>,
+    /// Frames as PNG (see `RecordOptions::png`).
+    pub png: bool,
     #[cfg(feature = "live")]
     live: Option<crate::live::Live>,
     #[cfg(feature = "live")]
@@ -109,6 +116,8 @@ impl Writer {
             rx_parser: Parser::new(),
             tx_parser: Parser::new(),
             scratch: Vec::new(),
+            png_buf: Vec::new(),
+            png: false,
             #[cfg(feature = "live")]
             live: None,
             #[cfg(feature = "live")]
@@ -193,21 +202,40 @@ impl Writer {
         use std::io::Write as _;
         let mut out = std::mem::take(&mut self.scratch);
         out.clear();
+        let mut png = std::mem::take(&mut self.png_buf);
+        let px = if self.png {
+            use image::ImageEncoder as _;
+            png.clear();
+            let enc = image::codecs::png::PngEncoder::new_with_quality(
+                &mut png,
+                image::codecs::png::CompressionType::Fast,
+                image::codecs::png::FilterType::Sub,
+            );
+            if let Err(e) = enc.write_image(px, w, h, image::ExtendedColorType::L8) {
+                self.png_buf = png;
+                self.scratch = out;
+                return self.stop(format!("PNG encoding failed: {e}"));
+            }
+            &png[..]
+        } else {
+            px
+        };
         let _ = write!(
             out,
             "{{\"timestamp\":{{\"sec\":{},\"nsec\":{}}},\"frame_id\":\"camera\",\"width\":{w},\"height\":{h},\
-             \"encoding\":\"mono8\",\"step\":{w},\"exposure_us\":{exposure_us},\"arrival_us\":{arrival_us},\
-             \"dropped_before\":{dropped},\"data\":\"",
+             \"exposure_us\":{exposure_us},\"arrival_us\":{arrival_us},\"dropped_before\":{dropped},{}\"data\":\"",
             exposure_us / 1_000_000,
-            (exposure_us % 1_000_000) * 1000
+            (exposure_us % 1_000_000) * 1000,
+            if self.png { "\"format\":\"png\",".to_string() } else { format!("\"encoding\":\"mono8\",\"step\":{w},") }
         );
         let start = out.len();
         out.resize(start + base64::encoded_len(px.len(), true).unwrap_or(0), 0);
         let n = base64::engine::general_purpose::STANDARD.encode_slice(px, &mut out[start..]).unwrap_or(0);
         out.truncate(start + n);
         out.extend_from_slice(b"\"}");
-        self.put_bytes(topic::IMAGE, t, &out);
+        self.put_bytes(if self.png { topic::IMAGE_PNG } else { topic::IMAGE }, t, &out);
         self.scratch = out;
+        self.png_buf = png;
     }
 
     pub fn run(mut self, rx: Receiver<Record>) {
@@ -289,8 +317,11 @@ impl Writer {
                 });
                 self.put(topic::ESTIMATE, t, &v);
             }
-            Record::Counters { t, c } => {
-                let v = serde_json::to_value(c).unwrap_or(Value::Null);
+            Record::Counters { t, c, f } => {
+                let mut v = serde_json::to_value(c).unwrap_or(Value::Null);
+                if let Value::Object(m) = &mut v {
+                    m.insert("filter".into(), serde_json::to_value(f).unwrap_or(Value::Null));
+                }
                 self.put(topic::COUNTERS, t, &v);
             }
             Record::Health { t, h } => {

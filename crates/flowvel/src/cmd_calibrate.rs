@@ -211,7 +211,7 @@ fn from_recording(p: &Path, m: &MountArgs) -> Result<()> {
         json: None,
         report: None,
         plot_format: crate::plot::Format::Svg,
-        record: crate::recording::RecordArgs { record: None, record_frames: 1, live: None },
+        record: crate::recording::RecordArgs { record: None, record_frames: 1, record_png: false, live: None },
         config: None,
         set: m.set.clone(),
         export_folder: None,

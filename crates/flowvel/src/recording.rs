@@ -20,6 +20,10 @@ pub struct RecordArgs {
     /// Serve the same channels to the Foxglove app (Open connection >
     /// Foxglove WebSocket, ws://ADDR) while running; localhost:8765 unless an
     /// address is given. Bounded rate, never blocks the loop (feature `live`).
+    /// Frames as lossless PNG (foxglove.CompressedImage on /camera/image/compressed): about a
+    /// third of the size, encoded on the recorder's thread.
+    #[arg(long)]
+    pub record_png: bool,
     #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765", value_name = "ADDR")]
     pub live: Option<std::net::SocketAddr>,
 }
@@ -33,6 +37,7 @@ impl RecordArgs {
             path: self.record.clone(),
             live: self.live,
             frame_every: self.record_frames,
+            png: self.record_png,
             ..flowvel_record::RecordOptions::new("")
         })
     }
