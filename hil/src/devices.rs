@@ -178,6 +178,18 @@ struct Stream {
     next_us: u64,
 }
 
+/// An armed ArduPilot copter's HEARTBEAT (the simulated and the replay autopilot send it).
+pub fn autopilot_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
 /// What the simulated autopilot received from us.
 #[derive(Debug, Clone, Default)]
 pub struct AutopilotLog {
@@ -424,14 +436,7 @@ impl SimAutopilot {
                 time_unix_usec: 1_765_000_000_000_000 + boot,
                 time_boot_ms: (boot / 1000) as u32,
             }),
-            _ => MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                custom_mode: 0,
-                mavtype: MavType::MAV_TYPE_QUADROTOR,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
-                system_status: MavState::MAV_STATE_ACTIVE,
-                mavlink_version: 3,
-            }),
+            _ => autopilot_heartbeat(),
         }
     }
 

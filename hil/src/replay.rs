@@ -14,8 +14,7 @@ use std::rc::Rc;
 
 use embedded_hal::i2c::{ErrorType, I2c, Operation};
 use flowvel_mavlink::mavlink::dialects::ardupilotmega::{
-    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA,
-    HIGHRES_IMU_DATA, TIMESYNC_DATA,
+    MavMessage, ATTITUDE_QUATERNION_DATA, HIGHRES_IMU_DATA, TIMESYNC_DATA,
 };
 use flowvel_mavlink::{mem_pipe, Encoder, MemEnd, Parser, Transport};
 use flowvel_msgs::{Clock, Micros, SimClock};
@@ -81,14 +80,7 @@ impl ReplayAutopilot {
             LinkInput::Samples { imu, attitude } => {
                 if now >= self.next_heartbeat {
                     self.next_heartbeat = now + 1_000_000;
-                    self.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                        custom_mode: 0,
-                        mavtype: MavType::MAV_TYPE_QUADROTOR,
-                        autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                        base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
-                        system_status: MavState::MAV_STATE_ACTIVE,
-                        mavlink_version: 3,
-                    }));
+                    self.send(&crate::devices::autopilot_heartbeat());
                 }
                 while let Some(a) = attitude.get(self.next_att).filter(|a| a.t_us <= now) {
                     let q = a.q_wxyz;

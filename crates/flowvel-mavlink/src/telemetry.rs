@@ -66,7 +66,8 @@ pub fn euler_from_quat(q: [f64; 4]) -> [f64; 3] {
     [roll, pitch, yaw]
 }
 
-fn scaled_imu(t_us: u64, acc: [i16; 3], gyro: [i16; 3], source: ImuSource) -> ImuSample {
+/// RAW_IMU-style milli-g and mrad/s in SI units (the recorder's decoding uses it too).
+pub fn scaled_imu(t_us: u64, acc: [i16; 3], gyro: [i16; 3], source: ImuSource) -> ImuSample {
     ImuSample {
         t_us,
         accel_body: acc.map(|a| f64::from(a) * G0 / 1000.0),

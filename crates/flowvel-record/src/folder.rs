@@ -285,7 +285,6 @@ pub fn decode_link(rec: &Recording) -> (Vec<ImuRow>, Vec<AttitudeRow>) {
             LinkInput::Raw(_) => (Vec::new(), Vec::new()),
         };
     };
-    const G0: f64 = flowvel_mavlink::telemetry::G0;
     let mut p = flowvel_mavlink::Parser::new();
     let mut raw_imu = Vec::new();
     let mut raw_att = Vec::new();
@@ -295,14 +294,9 @@ pub fn decode_link(rec: &Recording) -> (Vec<ImuRow>, Vec<AttitudeRow>) {
         while let Some((_, m)) = p.next_message() {
             match m {
                 MavMessage::RAW_IMU(x) => {
-                    let a = |v: i16| f64::from(v) * G0 / 1000.0;
-                    let g = |v: i16| f64::from(v) / 1000.0;
                     offset = offset.min(*t as i64 - x.time_usec as i64);
-                    raw_imu.push((
-                        x.time_usec,
-                        [g(x.xgyro), g(x.ygyro), g(x.zgyro)],
-                        [a(x.xacc), a(x.yacc), a(x.zacc)],
-                    ));
+                    let s = raw_imu_si(&x);
+                    raw_imu.push((x.time_usec, s.gyro_body, s.accel_body));
                 }
                 MavMessage::ATTITUDE_QUATERNION(x) => {
                     let tb = u64::from(x.time_boot_ms) * 1000;
@@ -321,6 +315,18 @@ pub fn decode_link(rec: &Recording) -> (Vec<ImuRow>, Vec<AttitudeRow>) {
     imu.dedup_by_key(|r| r.t_us);
     att.dedup_by_key(|r| r.t_us);
     (imu, att)
+}
+
+/// RAW_IMU in SI units, stamped with the autopilot's own time.
+pub(crate) fn raw_imu_si(
+    x: &flowvel_mavlink::mavlink::dialects::ardupilotmega::RAW_IMU_DATA,
+) -> flowvel_msgs::ImuSample {
+    flowvel_mavlink::telemetry::scaled_imu(
+        x.time_usec,
+        [x.xacc, x.yacc, x.zacc],
+        [x.xgyro, x.ygyro, x.zgyro],
+        flowvel_msgs::ImuSource::RawImu,
+    )
 }
 
 /// The sonar's readings in a raw recording: each successful two-byte read.

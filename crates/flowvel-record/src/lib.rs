@@ -81,14 +81,21 @@ pub struct RecordOptions {
     pub png: bool,
 }
 
+impl Default for RecordOptions {
+    /// Nowhere to write yet; every frame, raw.
+    fn default() -> Self {
+        Self { path: None, live: None, frame_every: 1, queue: 4096, image_buffers: 16, png: false }
+    }
+}
+
 impl RecordOptions {
     pub fn new(path: impl Into<PathBuf>) -> Self {
-        Self { path: Some(path.into()), live: None, frame_every: 1, queue: 4096, image_buffers: 16, png: false }
+        Self { path: Some(path.into()), ..Self::default() }
     }
 
     /// The live view alone, no file.
     pub fn live(addr: std::net::SocketAddr) -> Self {
-        Self { path: None, live: Some(addr), frame_every: 1, queue: 4096, image_buffers: 16, png: false }
+        Self { live: Some(addr), ..Self::default() }
     }
 }
 

@@ -342,15 +342,13 @@ impl Writer {
 
     /// The autopilot's IMU and attitude, for plots.
     fn telemetry(&mut self, t: Micros, m: &MavMessage) {
-        const G0: f64 = flowvel_mavlink::telemetry::G0;
         match m {
             MavMessage::RAW_IMU(d) => {
-                let a = |x: i16| f64::from(x) * G0 / 1000.0;
-                let g = |x: i16| f64::from(x) / 1000.0;
+                let s = crate::folder::raw_imu_si(d);
                 let v = json!({
                     "time_usec": d.time_usec,
-                    "gyro": v3([g(d.xgyro), g(d.ygyro), g(d.zgyro)]),
-                    "accel": v3([a(d.xacc), a(d.yacc), a(d.zacc)]),
+                    "gyro": v3(s.gyro_body),
+                    "accel": v3(s.accel_body),
                 });
                 self.put(topic::IMU, t, &v);
             }

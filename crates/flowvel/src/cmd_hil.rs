@@ -207,16 +207,22 @@ pub fn run(a: &HilArgs) -> Result<()> {
         anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be a positive number of seconds, got {d}");
     }
     let log = fly(&s, &opts, a.quiet)?;
+    publish(&log, a.json.as_deref(), a.report.as_deref(), a.plot_format)
+}
+
+/// What a flight or a replay came to: the summary printed, the recorder's
+/// line, `--json` and `--report` (one path for `hil` and `replay`).
+pub fn publish(log: &FlightLog, json: Option<&Path>, report_dir: Option<&Path>, format: Format) -> Result<()> {
     let summary = log.summary();
     print_summary(&summary);
     if let Some(r) = &log.recording {
         print_recording(r);
     }
-    if let Some(p) = &a.json {
+    if let Some(p) = json {
         write_json(p, &summary)?;
     }
-    if let Some(dir) = &a.report {
-        report(dir, &log, &summary, a.plot_format)?;
+    if let Some(dir) = report_dir {
+        report(dir, log, &summary, format)?;
         println!("report: {}", dir.join("index.html").display());
     }
     Ok(())

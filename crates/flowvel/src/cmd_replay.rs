@@ -11,10 +11,10 @@ use flowvel_hil::{HilOptions, Scenario};
 use flowvel_record::read::Recording;
 use flowvel_runtime::RuntimeConfig;
 
-use crate::cmd_hil::{print_summary, progress_bar, report, write_json};
+use crate::cmd_hil::{progress_bar, publish};
 use crate::config::Config;
 use crate::plot::Format;
-use crate::recording::{print_recording, RecordArgs};
+use crate::recording::RecordArgs;
 
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
@@ -132,19 +132,7 @@ pub fn run(a: &ReplayArgs) -> Result<()> {
     let pb = progress_bar(a.quiet, "replay");
     let log = replay(&rec, cfg, &opts, &mut |f| pb.set_position((f * 1000.0) as u64))?;
     pb.finish_and_clear();
-    let summary = log.summary();
-    print_summary(&summary);
-    if let Some(r) = &log.recording {
-        print_recording(r);
-    }
-    if let Some(p) = &a.json {
-        write_json(p, &summary)?;
-    }
-    if let Some(dir) = &a.report {
-        report(dir, &log, &summary, a.plot_format)?;
-        println!("report: {}", dir.join("index.html").display());
-    }
-    Ok(())
+    publish(&log, a.json.as_deref(), a.report.as_deref(), a.plot_format)
 }
 
 #[cfg(test)]

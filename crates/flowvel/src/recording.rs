@@ -38,7 +38,7 @@ impl RecordArgs {
             live: self.live,
             frame_every: self.record_frames,
             png: self.record_png,
-            ..flowvel_record::RecordOptions::new("")
+            ..flowvel_record::RecordOptions::default()
         })
     }
 }
