@@ -98,6 +98,9 @@ pub struct TopUpReport {
     /// Pixels scored (with the detector's margins).
     pub scored_px: usize,
     pub added: usize,
+    /// Whether short cells were left for the next call (a full pass capped
+    /// by [`FeatureSet::set_full_pass_cells`]).
+    pub partial: bool,
 }
 
 /// Strips are this much wider than the estimated entry, pixels: for the
@@ -108,6 +111,14 @@ const STRIP_MARGIN: usize = 2;
 #[derive(Debug, Clone)]
 pub struct FeatureSet {
     params: FeatureSetParams,
+    /// Features kept at most (`params.max_features` unless a loop short of
+    /// time lowered it, [`FeatureSet::set_target`]).
+    target: usize,
+    /// Short cells a full pass scores at most per call, and the cell the
+    /// next capped pass starts at (so a cell without corners cannot hold
+    /// the others back).
+    full_cells: usize,
+    full_from: usize,
     width: usize,
     height: usize,
     prev: Pyramid,
@@ -182,6 +193,9 @@ impl FeatureSet {
         let (hole_cols, hole_rows) = (width.div_ceil(hole_cell), height.div_ceil(hole_cell));
         Ok(Self {
             params,
+            target: n,
+            full_cells: usize::MAX,
+            full_from: 0,
             width,
             height,
             prev: Pyramid::new(width, height, params.lk.max_level)?,
@@ -444,8 +458,15 @@ impl FeatureSet {
     fn retrack_far(&mut self, first: usize, full: usize) -> Result<(), VisionError> {
         let radius = self.params.fallback_radius * (1u32 << first.min(16)) as f32;
         self.retry.clear();
+        let (w1, h1) = ((self.width - 1) as f32 + radius, (self.height - 1) as f32 + radius);
         for i in 0..self.pts.len() {
             let (q, g) = (self.guess[i], self.guess0[i]);
+            // A point predicted out of view is lost either way (a search
+            // near it ends outside the image): at speed that is several
+            // points a frame, each a search through every level.
+            if !(g[0] >= -radius && g[1] >= -radius && g[0] <= w1 && g[1] <= h1) {
+                continue;
+            }
             let d2 = (q[0] - g[0]).powi(2) + (q[1] - g[1]).powi(2);
             // NaN distances fail the test too.
             if !(self.status[i] == LkStatus::Tracked && d2 <= radius * radius) {
@@ -555,14 +576,14 @@ impl FeatureSet {
             return Ok(0);
         }
         let incremental = self.params.incremental && self.motion_known && !self.stale;
-        let room = self.params.max_features.saturating_sub(self.feats.len()).min(budget);
+        let room = self.target.saturating_sub(self.feats.len()).min(budget);
         let mut added = 0;
         if room > 0 && incremental {
             self.build_regions();
             added += self.top_up_cells(room, true)?;
             self.report.incremental = true;
         }
-        let few = (self.feats.len() as f32) < self.params.full_below * self.params.max_features as f32;
+        let few = (self.feats.len() as f32) < self.params.full_below * self.target as f32;
         if room > added && (!incremental || few) {
             added += self.top_up_cells(room - added, false)?;
             self.report.full = true;
@@ -570,9 +591,54 @@ impl FeatureSet {
         self.report.added = added;
         self.enter = [0.0; 4];
         self.holes.clear();
-        self.stale = false;
+        // Cells a capped full pass did not reach get theirs next call.
+        self.stale = self.report.partial;
         self.synced = true;
         Ok(added)
+    }
+
+    /// How many features to keep, at most `max_features` and at least 1:
+    /// a loop short of time tracks fewer (tracking and solving cost per
+    /// feature). Features beyond a lowered target are dropped evenly over
+    /// the list (old and new, everywhere in the image), not by position,
+    /// so the spread of what remains is kept.
+    pub fn set_target(&mut self, n: usize) {
+        self.target = n.clamp(1, self.params.max_features);
+        let len = self.feats.len();
+        if len <= self.target {
+            return;
+        }
+        let excess = len - self.target;
+        let mut keep = 0;
+        for i in 0..len {
+            // Drop index i when it is the next of `excess` evenly spaced ones.
+            let dropped_before = i * excess / len;
+            let dropped_after = (i + 1) * excess / len;
+            if dropped_after == dropped_before {
+                self.feats[keep] = self.feats[i];
+                keep += 1;
+            }
+        }
+        self.feats.truncate(keep);
+    }
+
+    /// Caps the short cells one full pass scores (at least 1; `usize::MAX`,
+    /// the default, for all): a full pass costs per pixel, and on a slow
+    /// core the whole image is several frame intervals, so a loop short of
+    /// time spreads it over frames. Until every short cell had its turn the
+    /// next call scores whole cells again.
+    pub fn set_full_pass_cells(&mut self, k: usize) {
+        self.full_cells = k.max(1);
+    }
+
+    /// Pixels of one grid cell (the unit of [`FeatureSet::set_full_pass_cells`]).
+    pub fn cell_px(&self) -> usize {
+        (self.width / self.params.grid_cols) * (self.height / self.params.grid_rows)
+    }
+
+    /// The current target (see [`FeatureSet::set_target`]).
+    pub fn target(&self) -> usize {
+        self.target
     }
 
     /// What the last [`FeatureSet::top_up`] did.
@@ -658,7 +724,7 @@ impl FeatureSet {
     /// the incremental regions (`within_regions`) or in all of it.
     fn top_up_cells(&mut self, room: usize, within_regions: bool) -> Result<usize, VisionError> {
         let cells = self.cell_count.len();
-        let share = self.params.max_features.div_ceil(cells);
+        let share = self.target.div_ceil(cells);
         self.cell_count.fill(0);
         for i in 0..self.feats.len() {
             let c = self.cell_of(self.feats[i].pos);
@@ -667,13 +733,23 @@ impl FeatureSet {
         self.pts.clear();
         self.pts.extend(self.feats.iter().map(|f| f.pos));
         let mut added = 0;
-        for c in 0..cells {
+        let (mut scored, start) = (0, if within_regions { 0 } else { self.full_from % cells });
+        for k in 0..cells {
+            let c = (start + k) % cells;
             if added >= room {
                 break;
             }
             let missing = share.saturating_sub(self.cell_count[c]).min(room - added);
             if missing == 0 {
                 continue;
+            }
+            if !within_regions {
+                if scored == self.full_cells {
+                    self.report.partial = true;
+                    self.full_from = c;
+                    break;
+                }
+                scored += 1;
             }
             let rect = self.cell_rect(c);
             self.cell_regions.clear();

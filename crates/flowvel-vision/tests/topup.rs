@@ -305,3 +305,62 @@ fn few_features_after_the_strips_fall_back_to_whole_cells() {
     assert!(r.incremental && !r.full, "{r:?}");
     assert!(FeatureSet::new(W, H, params(1.5)).is_err());
 }
+
+#[test]
+fn a_capped_full_pass_spreads_over_calls_and_ends_where_one_pass_does() {
+    let img = frame(0, None);
+    let mut one = FeatureSet::new(W, H, params(0.0)).unwrap();
+    one.load_frame(&img.view()).unwrap();
+    one.top_up(60).unwrap();
+    let whole: Vec<[f32; 2]> = one.features().iter().map(|f| f.pos).collect();
+    assert!(!one.last_top_up().partial && whole.len() >= 50, "{}", whole.len());
+
+    let mut capped = FeatureSet::new(W, H, params(0.0)).unwrap();
+    capped.set_full_pass_cells(2);
+    capped.load_frame(&img.view()).unwrap();
+    let cell = capped.cell_px();
+    let mut calls = 0;
+    loop {
+        capped.top_up(60).unwrap();
+        calls += 1;
+        let r = capped.last_top_up();
+        assert!(r.full && r.scored_px <= 2 * 2 * cell, "call {calls}: {r:?}");
+        if !r.partial {
+            break;
+        }
+        assert!(calls < 12, "never finished");
+    }
+    // 12 cells, two a call: six calls, the same corners (cells do not interact:
+    // each takes its share away from the features found so far).
+    assert_eq!(calls, 6);
+    let mut a = whole.clone();
+    let mut b: Vec<[f32; 2]> = capped.features().iter().map(|f| f.pos).collect();
+    let key = |p: &[f32; 2]| (p[1].to_bits(), p[0].to_bits());
+    a.sort_by_key(key);
+    b.sort_by_key(key);
+    assert_eq!(a, b);
+}
+
+#[test]
+fn a_lowered_target_drops_features_evenly_and_caps_the_top_up() {
+    let mut fs = FeatureSet::new(W, H, params(0.0)).unwrap();
+    fs.load_frame(&frame(0, None).view()).unwrap();
+    fs.top_up(60).unwrap();
+    let before: Vec<u64> = fs.features().iter().map(|f| f.id).collect();
+    assert!(before.len() >= 50);
+    fs.set_target(30);
+    assert_eq!((fs.target(), fs.features().len()), (30, 30));
+    // Dropped evenly over the list: the kept ids still span it.
+    let kept: Vec<u64> = fs.features().iter().map(|f| f.id).collect();
+    assert!(kept.windows(2).all(|w| w[0] < w[1]));
+    assert!(kept[0] <= before[1] && *kept.last().unwrap() >= before[before.len() - 2], "{kept:?}");
+    fs.advance();
+    track(&mut fs, 1, &frame(1, None));
+    fs.top_up(60).unwrap();
+    assert!(fs.features().len() <= 30, "{}", fs.features().len());
+    // Raised again, it fills up; never above max_features, never below 1.
+    fs.set_target(1000);
+    assert_eq!(fs.target(), 60);
+    fs.set_target(0);
+    assert_eq!(fs.target(), 1);
+}
