@@ -157,6 +157,11 @@ pub struct CameraSection {
     /// Brightness wobble amplitude (0.1 = +-10 %) and its period, s.
     pub gain_wobble: f64,
     pub gain_period_s: f64,
+    /// The mount's image rotation about the body's down axis, deg, as the
+    /// config's `mount.camera_yaw_deg` (0: image top towards the nose; 180:
+    /// towards the tail, so forward flight moves the ground up the image,
+    /// against the rolling shutter's readout). The loop is configured with it.
+    pub yaw_deg: f64,
 }
 
 impl Default for CameraSection {
@@ -174,6 +179,7 @@ impl Default for CameraSection {
             noise: 1.0,
             gain_wobble: 0.0,
             gain_period_s: 5.0,
+            yaw_deg: 0.0,
         }
     }
 }
@@ -385,6 +391,9 @@ pub struct PipelineSection {
     pub photometric: String,
     /// Top up once fewer than this share of max_features are left.
     pub topup_below: f64,
+    /// The velocity filter refuses fixes faster than this, m/s (a
+    /// plausibility cap; `flowvel vmax` raises it above its ramp).
+    pub max_speed_m_s: f64,
 }
 
 impl Default for PipelineSection {
@@ -403,6 +412,7 @@ impl Default for PipelineSection {
             window_sigma_px: None,
             photometric: "none".into(),
             topup_below: 0.9,
+            max_speed_m_s: flowvel_runtime::FilterConfig::default().max_speed,
         }
     }
 }
@@ -546,6 +556,12 @@ impl Scenario {
         if tr.lever_arm.is_some_and(|l| l.iter().any(|x| !(x.is_finite() && x.abs() <= 2.0))) {
             return Err(self.bad("truth.lever_arm", "each component finite, within +-2 m"));
         }
+        if !(self.pipeline.max_speed_m_s.is_finite() && self.pipeline.max_speed_m_s > 0.0) {
+            return Err(self.bad("pipeline.max_speed_m_s", "finite, > 0"));
+        }
+        if !(self.camera.yaw_deg.is_finite() && self.camera.yaw_deg.abs() <= 360.0) {
+            return Err(self.bad("camera.yaw_deg", "finite, within +-360 deg"));
+        }
         if tr.camera_rotation_deg.iter().any(|a| !(a.is_finite() && a.abs() <= 30.0)) {
             return Err(self.bad("truth.camera_rotation_deg", "each angle finite, within +-30 deg"));
         }
@@ -557,11 +573,23 @@ impl Scenario {
         Ok(())
     }
 
-    /// The true mount of the simulated airframe (`[truth]`, else the configured one).
+    /// The mount the loop is configured with: the scenario's lever arm and
+    /// camera yaw (`mount.camera_yaw_deg`'s sign convention).
+    pub fn configured_mount(&self) -> flowvel_core::CameraMount {
+        let yaw = nalgebra::Vector3::new(0.0, 0.0, -self.camera.yaw_deg.to_radians());
+        flowvel_core::CameraMount::nadir_rotated(self.pipeline.lever_arm.into(), yaw)
+    }
+
+    /// The true mount of the simulated airframe: the configured yaw, then
+    /// `[truth]`'s rotation about the body's axes and its lever arm.
     pub fn true_mount(&self) -> flowvel_core::CameraMount {
         let t = &self.truth;
         let lever = t.lever_arm.unwrap_or(self.pipeline.lever_arm);
-        flowvel_core::CameraMount::nadir_rotated(lever.into(), t.camera_rotation_deg.map(f64::to_radians).into())
+        let yaw = nalgebra::Vector3::new(0.0, 0.0, -self.camera.yaw_deg.to_radians());
+        let mut m = flowvel_core::CameraMount::nadir_rotated(lever.into(), yaw);
+        let r = t.camera_rotation_deg.map(f64::to_radians);
+        m.r_cam_body *= nalgebra::UnitQuaternion::from_euler_angles(r[0], r[1], r[2]).inverse();
+        m
     }
 
     /// The flight plan in SI units.

@@ -95,6 +95,8 @@ pub struct FrameRecord {
     pub t_s: f64,
     pub features: usize,
     pub tracked: usize,
+    /// The loop's feature target after the frame (lowered when short of time).
+    pub target: usize,
     pub fix: bool,
     /// "fix", or why there was none ([`NoFix::name`]).
     pub outcome: &'static str,
@@ -311,7 +313,7 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
     let reject = opts.reject.unwrap_or(p.reject);
     Ok(RuntimeConfig {
         intrinsics,
-        mount: opts.mount.unwrap_or_else(|| CameraMount::nadir(p.lever_arm.into())),
+        mount: opts.mount.unwrap_or_else(|| s.configured_mount()),
         sonar_mount: SonarMount::along_optical_axis(p.sonar_offset.into(), p.sonar_cone_deg.to_radians()),
         features: FeatureSetParams {
             max_features: p.max_features,
@@ -334,6 +336,7 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
         },
         frame_interval_us: (1e6 / c.fps).round() as u64,
         detect_fraction: 0.6,
+        load: flowvel_runtime::LoadBudget::default(),
         topup_below: p.topup_below,
         timing: match opts.cpu_scale {
             None => Timing::Free,
@@ -348,7 +351,7 @@ pub fn runtime_config(s: &Scenario, opts: &HilOptions) -> Result<RuntimeConfig, 
         sonar_stale_us: 400_000,
         max_gap_frames: 6,
         guards: Guards::default(),
-        filter: FilterConfig::default(),
+        filter: FilterConfig { max_speed: p.max_speed_m_s, ..FilterConfig::default() },
         // The camera model stamps frames as the Pi's unicam does: at the
         // start of the first row's readout.
         camera: CameraTiming {
@@ -637,6 +640,7 @@ impl Scorer {
             t_s: now as f64 * 1e-6,
             features: fs.features().len(),
             tracked,
+            target: rt.feature_target(),
             fix,
             outcome: match o {
                 FrameOutcome::Fix { .. } => "fix",
@@ -788,6 +792,11 @@ pub struct FlightSummary {
     pub detect_deferred: u64,
     /// Top-ups run over budget because tracking was starving.
     pub detect_forced: u64,
+    /// Frames after which the loop lowered its feature target for time,
+    /// and the target's median and smallest value over the processed frames.
+    pub target_cuts: u64,
+    pub feature_target_median: usize,
+    pub feature_target_min: usize,
     /// What the velocity filter decided about the fixes.
     pub filter: FilterStats,
     /// Feature tracks whose prediction was off and that were tracked again
@@ -965,6 +974,9 @@ impl FlightLog {
         .map(|(k, v)| (k.to_string(), v))
         .collect();
         let vmax = v_max(&self.samples);
+        let mut targets: Vec<usize> = self.frames.iter().map(|f| f.target).collect();
+        targets.sort_unstable();
+        let median_target = targets.get(targets.len() / 2).copied().unwrap_or(0);
         let acc = &self.acceptance;
         let ignored_total = acc.messages.values().map(|m| m.ignored.values().sum::<u64>()).sum();
         let d = self.samples.first().map_or(1.0, |s| s.height_m).max(0.2);
@@ -984,6 +996,9 @@ impl FlightLog {
             overruns: c.overruns,
             detect_deferred: c.detect_deferred,
             detect_forced: c.detect_forced,
+            target_cuts: c.target_cuts,
+            feature_target_median: median_target,
+            feature_target_min: targets.first().copied().unwrap_or(0),
             filter: self.filter,
             retracked: c.retracked,
             no_fix,

@@ -90,3 +90,32 @@ fn recording_adds_no_allocation_to_the_loop() {
     assert!(flowvel_testkit::thread_allocations() > before);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Short of time (modelled cost of a Pi-class core at 200 fps) the loop
+/// lowers its feature target and spreads full detections over frames: that
+/// too allocates nothing.
+#[test]
+fn a_loop_short_of_time_does_not_allocate() {
+    let s = Scenario::load("dash200").unwrap();
+    let opts = HilOptions { duration_s: Some(4.0), cpu_scale: Some(8.0), modelled: true, ..Default::default() };
+    let mut hil = Hil::build(&s, &opts).unwrap();
+    let (mut in_loop, mut frames) = (0usize, 0usize);
+    while hil.clock.now_us() < 4_000_000 {
+        let now = hil.clock.now_us();
+        hil.autopilot.run_until(now);
+        hil.camera.run_until(now);
+        let before = flowvel_testkit::thread_allocations();
+        let out = hil.runtime.step(&mut hil.camera);
+        let after = flowvel_testkit::thread_allocations();
+        if now > 1_500_000 {
+            in_loop += after - before;
+            frames += usize::from(out.is_some());
+        }
+        hil.autopilot.read_incoming(now);
+        hil.clock.advance(1000);
+    }
+    assert!(frames > 300, "{frames} frames");
+    assert!(hil.runtime.counters.target_cuts > 0, "the target was never lowered");
+    assert!(hil.runtime.feature_target() < 100);
+    assert_eq!(in_loop, 0, "{in_loop} allocations in {frames} steady-state frames");
+}

@@ -36,3 +36,30 @@ fn modelled_timing_is_deterministic() {
     assert_eq!(a.max_err_m_s, b.max_err_m_s);
     assert_eq!(a.time_ms["total"], b.time_ms["total"]);
 }
+
+#[test]
+fn short_of_time_the_loop_keeps_fewer_features_never_when_time_is_free() {
+    let s = Scenario::load("dash200").unwrap();
+    let r = fly_modelled(&s, 8.0);
+    assert!(r.target_cuts > 0, "the target must come down: {r:?}");
+    // Down to the floor, no lower (LoadBudget::default().min_features).
+    assert_eq!(r.feature_target_min, 40, "{r:?}");
+    // A deterministic run's compute takes no time: the target stays.
+    let opts = HilOptions { duration_s: Some(3.0), ..Default::default() };
+    let d = Hil::build(&s, &opts).unwrap().run(&mut |_| {}).summary();
+    assert_eq!((d.target_cuts, d.feature_target_min), (0, 100), "{d:?}");
+}
+
+#[test]
+fn the_prediction_follows_the_rolling_shutter_at_40_px_a_frame() {
+    // 6 m/s at 1 m in the cropped mode moves the image 40 px a frame: a
+    // prediction that ignored the readout was 7 % (3-4 px) off, past the
+    // fine levels' radius, and 8-13 features a frame were tracked again
+    // through every level (13015 over the first 8 s before the fix, 8 a frame).
+    let s = Scenario::load("dash200").unwrap();
+    let opts = HilOptions { duration_s: Some(5.0), ..Default::default() };
+    let r = Hil::build(&s, &opts).unwrap().run(&mut |_| {}).summary();
+    let per_frame = r.retracked as f64 / r.frames as f64;
+    assert!(per_frame < 1.5, "{per_frame:.2} retried a frame ({} of {} frames)", r.retracked, r.frames);
+    assert!(r.rms_m_s.horizontal < 0.04, "{:?}", r.rms_m_s);
+}

@@ -70,6 +70,8 @@ pub struct RuntimeConfig {
     /// Top-up detection runs only while the frame has used less than this
     /// share of its budget; otherwise it is deferred to a later frame.
     pub detect_fraction: f64,
+    /// How many features the loop keeps when it is short of time.
+    pub load: LoadBudget,
     /// Top up only once the feature count fell below this share of
     /// `features.max_features` (hysteresis: a few lost features do not cost a
     /// detection every frame; 1.0 tops up whenever one is missing).
@@ -105,6 +107,38 @@ pub struct RuntimeConfig {
     pub filter: FilterConfig,
     pub link: LinkConfig,
 }
+
+/// The loop's answer to a CPU too slow for its frame rate (SPEC section 9:
+/// a fixed budget per frame): tracking and solving cost per feature, so a
+/// loop whose frames take more than `high` of the frame interval keeps
+/// fewer features, down to `min_features`, and takes them back while its
+/// frames take less than `low`. Without it the frames overrun, detection is
+/// deferred until tracking starves, a forced full detection overruns
+/// further, and the camera drops frames. Only compute that reaches the
+/// loop's clock counts: a deterministic HIL run never lowers the target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadBudget {
+    /// Share of the frame interval above which the target is lowered.
+    pub high: f64,
+    /// Share below which it is raised again (towards `max_features`).
+    pub low: f64,
+    /// The target never goes below this many features.
+    pub min_features: usize,
+}
+
+impl Default for LoadBudget {
+    fn default() -> Self {
+        Self { high: 0.75, low: 0.5, min_features: 40 }
+    }
+}
+
+/// A scored pixel of detection costs about this many pyramid pixels
+/// (gradients, the structure tensor's box sums, the eigenvalue, maximum
+/// suppression against a pyramid level's smoothing and decimation): full
+/// detection 1.1-1.3 ms against 0.09 ms for levels 0-1 of 640x480
+/// (0.38 Mpx), this project's CI machine, `cargo bench -p flowvel-vision`.
+/// Only the first detection uses it; later ones use their measured cost.
+const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
 /// The camera's timing: which instant each image row stands for (SPEC
 /// section 12: the IMX219 is a rolling-shutter sensor; each row is exposed
@@ -289,6 +323,8 @@ pub struct Counters {
     pub resets: u64,
     /// Feature tracks that fell back from the predicted levels to all levels.
     pub retracked: u64,
+    /// Frames after which the feature target was lowered for time ([`LoadBudget`]).
+    pub target_cuts: u64,
 }
 
 impl Counters {
@@ -321,6 +357,7 @@ impl Counters {
         self.sonar_errors += o.sonar_errors;
         self.resets += o.resets;
         self.retracked += o.retracked;
+        self.target_cuts += o.target_cuts;
     }
 }
 
@@ -350,6 +387,10 @@ pub struct Runtime<C: Clock, T: Transport, I: I2c> {
     filter: VelocityFilter,
     /// Modelled compute of the current step so far, µs (Timing::Modelled).
     step_cost_us: f64,
+    /// The frames' compute as a share of the frame interval, smoothed.
+    load_ema: f64,
+    /// Detection's cost per scored pixel on the loop's clock, smoothed.
+    detect_us_per_px: Option<f64>,
     publisher: Publisher,
     last_frame_us: Option<Micros>,
     /// Checksum of the last frame taken as the reference (frozen-frame test).
@@ -434,6 +475,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         if !(0.0..=1.0).contains(&cfg.detect_fraction) {
             return Err(StartError::Config("detect_fraction must be within 0..1"));
         }
+        let lb = &cfg.load;
+        if !(lb.low > 0.0 && lb.low < lb.high && lb.high.is_finite()) || lb.min_features == 0 {
+            return Err(StartError::Config("load: 0 < low < high, min_features >= 1"));
+        }
         let (w, h) = (cfg.intrinsics.width as usize, cfg.intrinsics.height as usize);
         let fs = FeatureSet::new(w, h, cfg.features)?;
         let mut solver =
@@ -458,6 +503,8 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             last_quaternion_us: None,
             filter,
             step_cost_us: 0.0,
+            load_ema: 0.0,
+            detect_us_per_px: None,
             publisher,
             last_frame_us: None,
             last_frame_sum: None,
@@ -728,6 +775,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         let pyr_px = (0..=levels.min(self.cfg.features.lk.max_level)).map(|l| px >> (2 * l)).sum();
         let us = self.stage_us(t, Work::Pyramid { pixels: pyr_px });
         self.times.record(Stage::Pyramid, us);
+        let pyr_us_per_px = us as f64 / pyr_px.max(1) as f64;
 
         let outcome = match self.fs.frame_times() {
             Some((t0, t1)) => self.fix_interval(t0, t1, levels),
@@ -741,11 +789,15 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         let t = Instant::now();
         let budget = self.cfg.frame_interval_us as f64 * self.cfg.detect_fraction;
         let n = self.fs.features().len();
-        let want = (n as f64) < self.cfg.topup_below * self.cfg.features.max_features as f64;
-        let starving = n < self.cfg.guards.starve_below;
+        let target = self.fs.target();
+        let want = (n as f64) < self.cfg.topup_below * target as f64;
+        // A target lowered for time starves lower too (three quarters of it).
+        let starving = n < self.cfg.guards.starve_below.min(target * 3 / 4);
         let in_budget = (self.on_clock(start) as f64) < budget;
         if want && (in_budget || starving) {
-            if let Ok(k) = self.fs.top_up(self.cfg.features.max_features) {
+            let cells = self.full_pass_cells(start, pyr_us_per_px);
+            self.fs.set_full_pass_cells(cells);
+            if let Ok(k) = self.fs.top_up(target) {
                 self.counters.features_added += k as u64;
             }
             self.counters.detect_runs += 1;
@@ -756,6 +808,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             let pixels = if scanned > 0 { scanned + px } else { 0 };
             let us = self.stage_us(t, Work::Detect { pixels });
             self.times.record(Stage::Detect, us);
+            if scanned > 0 && !matches!(self.cfg.timing, Timing::Free) {
+                let per_px = us as f64 / scanned as f64;
+                self.detect_us_per_px = Some(self.detect_us_per_px.map_or(per_px, |a| a + 0.2 * (per_px - a)));
+            }
         } else if want {
             self.counters.detect_deferred += 1;
         }
@@ -777,7 +833,61 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         if total > self.cfg.frame_interval_us {
             self.counters.overruns += 1;
         }
+        self.govern_load(self.on_clock(start));
         outcome
+    }
+
+    /// How many short cells a full detection pass may score this frame: as
+    /// many as fit in what is left of `load.high` of the frame interval, at
+    /// least one, at the measured cost per scored pixel (before the first
+    /// detection: the pyramid's cost per pixel this frame times
+    /// `DETECT_PER_PYRAMID_PX`). Unlimited when compute takes no time on
+    /// the loop's clock (deterministic runs stay as they were).
+    fn full_pass_cells(&self, start: Instant, pyr_us_per_px: f64) -> usize {
+        if matches!(self.cfg.timing, Timing::Free) {
+            return usize::MAX;
+        }
+        let left = self.cfg.frame_interval_us as f64 * self.cfg.load.high - self.on_clock(start) as f64;
+        let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
+        let cell = per_px * self.fs.cell_px() as f64;
+        if cell > 0.0 && cell.is_finite() {
+            (left / cell).floor().max(1.0).min(usize::MAX as f64 / 2.0) as usize
+        } else {
+            usize::MAX
+        }
+    }
+
+    /// Moves the feature target after a frame that took `used_us` on the
+    /// loop's clock ([`LoadBudget`]): an overrun cuts a tenth at once, a
+    /// smoothed load above `high` one feature a frame; below `low` the
+    /// target grows by one a frame while the features fill it.
+    fn govern_load(&mut self, used_us: u64) {
+        let lb = self.cfg.load;
+        let load = used_us as f64 / self.cfg.frame_interval_us.max(1) as f64;
+        self.load_ema += 0.1 * (load - self.load_ema);
+        let target = self.fs.target();
+        let floor = lb.min_features.min(self.cfg.features.max_features);
+        let next = if load > 1.0 {
+            target - target / 10
+        } else if self.load_ema > lb.high {
+            target.saturating_sub(1)
+        } else if self.load_ema < lb.low && self.fs.features().len() >= target {
+            target + 1
+        } else {
+            target
+        };
+        let next = next.clamp(floor, self.cfg.features.max_features);
+        if next < target {
+            self.counters.target_cuts += 1;
+        }
+        if next != target {
+            self.fs.set_target(next);
+        }
+    }
+
+    /// The features the loop keeps at most now ([`LoadBudget`]).
+    pub fn feature_target(&self) -> usize {
+        self.fs.target()
     }
 
     /// The filter's verdict on a fix; only what it accepts is published.
@@ -840,7 +950,33 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             Some((g, v)) => {
                 let v = v.unwrap_or_else(Vector3::zeros);
                 let solver = &self.solver;
-                self.fs.track(|p| solver.predict(p, &v, &g, dt)).map(|t| t.len())
+                // Rolling shutter: a point that moves down the image by dy
+                // rows is seen readout x dy / height later in the next frame
+                // than where it was in this one, so its interval is longer
+                // (shorter moving up): dt' = dt + rs dy with dy = r dt' for
+                // an image speed of r rows/s, so dt' = dt / (1 - rs r). At
+                // 40 px a frame over a 480-row, 4 ms readout that is 7 % of
+                // the flow, past the fine levels' acceptance radius; at 200
+                // px a frame in the binned mode a third. One fixed-point
+                // pass after the closed form takes up the curvature.
+                let rs = if self.cfg.camera.per_row {
+                    self.cfg.camera.readout_us * 1e-6 / f64::from(self.cfg.intrinsics.height.max(1))
+                } else {
+                    0.0
+                };
+                self.fs
+                    .track(|p| {
+                        let q = solver.predict(p, &v, &g, dt);
+                        if rs == 0.0 || dt <= 0.0 {
+                            return q;
+                        }
+                        let r = f64::from(q[1] - p[1]) / dt;
+                        let dt_row = dt / (1.0 - rs * r).clamp(0.5, 2.0);
+                        let q = solver.predict(p, &v, &g, dt_row);
+                        let dt_row = (dt + rs * f64::from(q[1] - p[1])).clamp(0.5 * dt, 2.0 * dt);
+                        solver.predict(p, &v, &g, dt_row)
+                    })
+                    .map(|t| t.len())
             }
             None => self.fs.track(|p| p).map(|t| t.len()),
         };

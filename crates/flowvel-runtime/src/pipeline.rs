@@ -277,12 +277,18 @@ impl FixSolver {
     }
 
     /// Predicted pixel position after `dt` for a point at pixel `p`, from the
-    /// forward model [8.4] (two Euler sub-steps).
+    /// forward model [8.4] in Euler sub-steps of at most about 8 px (at
+    /// least two, at most 32): the field changes along a long path (a
+    /// tilted plane's depth, the perspective), and at 150 px a frame two
+    /// steps were 4 % off.
     pub fn predict(&self, p: [f32; 2], v_cam: &Vector3<f64>, g: &Geometry, dt: f64) -> [f32; 2] {
         let mut x = self.intrinsics.normalise(f64::from(p[0]), f64::from(p[1]));
-        let h = dt / 2.0;
-        for _ in 0..2 {
-            let xd = flowvel_core::solve::image_motion(x, v_cam, &g.omega_cam, &g.plane);
+        let xd0 = flowvel_core::solve::image_motion(x, v_cam, &g.omega_cam, &g.plane);
+        let px = xd0.norm() * dt.abs() * self.intrinsics.fx;
+        let n = if px.is_finite() { (px / 8.0).ceil().clamp(2.0, 32.0) as usize } else { 2 };
+        let h = dt / n as f64;
+        for k in 0..n {
+            let xd = if k == 0 { xd0 } else { flowvel_core::solve::image_motion(x, v_cam, &g.omega_cam, &g.plane) };
             x += xd * h;
         }
         let q = self.intrinsics.project(x);

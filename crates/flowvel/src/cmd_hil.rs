@@ -127,6 +127,12 @@ pub fn print_summary(s: &FlightSummary) {
         "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times, forced {}; tracks retried on all levels {}; link bad frames {}; sonar NACKs {}",
         s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.detect_forced, s.retracked, s.link_bad_frames, s.sonar_nacks
     );
+    if s.target_cuts > 0 {
+        println!(
+            "  short of time: the feature target was lowered {} times (median {}, lowest {})",
+            s.target_cuts, s.feature_target_median, s.feature_target_min
+        );
+    }
     let f = &s.filter;
     println!(
         "  filter: {} accepted, {} seeded, {} re-seeded, {} awaiting a second fix, {} gated, {} too fast, {} expired",
@@ -476,6 +482,17 @@ pub struct VmaxArgs {
     /// Camera modes to test (binned, cropped); default both.
     #[arg(long, num_args = 1..)]
     pub mode: Vec<String>,
+    /// Light for the exposure time (sun 0.4 ms, daylight 1.5 ms, overcast
+    /// 4.7 ms, indoor 8 ms): motion blur is exposure x image speed, so the
+    /// light can bound v_max before the optics or the CPU do.
+    #[arg(long, default_value = "daylight")]
+    pub light: String,
+    /// The camera's mount yaw, deg (`mount.camera_yaw_deg`): 0 puts the
+    /// image top towards the nose, so forward flight moves the ground down
+    /// the image with the rolling shutter's readout and each row sees more
+    /// motion; 180 moves it up the image, against the readout.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub camera_yaw: f64,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -501,11 +518,15 @@ struct VmaxReport {
     thesis_over_d: f64,
     px4flow_over_d: f64,
     cpu_scale: f64,
+    light: String,
+    camera_yaw_deg: f64,
 }
 
 /// A straight speed ramp at height `h` in mode `mode`.
-pub fn ramp_scenario(h: f64, mode: SensorMode, top: f64) -> Result<Scenario> {
+pub fn ramp_scenario(h: f64, mode: SensorMode, top: f64, light: &str, yaw_deg: f64) -> Result<Scenario> {
     let mut s = Scenario::load("fast")?;
+    s.camera.light = light.to_string();
+    s.camera.yaw_deg = yaw_deg;
     s.name = format!("vmax-{}-{h}m", mode.name());
     s.camera.mode = mode;
     s.camera.fps = match mode {
@@ -523,8 +544,10 @@ pub fn ramp_scenario(h: f64, mode: SensorMode, top: f64) -> Result<Scenario> {
     let dist = top * ramp / 2.0 * 1.02;
     s.trajectory.legs =
         vec![flowvel_hil::scenario::LegSection { to: [dist * 2.0, 0.0, h], speed: top, yaw_deg: None, hold_s: 0.0 }];
-    // Stop the flight at the top of the ramp.
+    // Stop the flight at the top of the ramp; the filter's plausibility cap
+    // (25 m/s) would otherwise be what is measured.
     s.duration_s = 1.0 + ramp;
+    s.pipeline.max_speed_m_s = s.pipeline.max_speed_m_s.max(1.25 * top);
     s.validate()?;
     Ok(s)
 }
@@ -543,12 +566,12 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
     for &h in &a.height {
         anyhow::ensure!(h.is_finite() && (0.3..=7.0).contains(&h), "--height {h}: the sonar measures 0.3 to 7 m");
         for &mode in &modes {
-            let s0 = ramp_scenario(h, mode, 1.0)?;
+            let s0 = ramp_scenario(h, mode, 1.0, &a.light, a.camera_yaw)?;
             let f = mode.focal_px(s0.camera.width);
             let bound = s0.camera.fps * f64::from(s0.camera.width) / f * h;
             // Ramp to 1.3x the image-crossing bound: failure comes before.
             let top = (1.3 * bound).min(40.0);
-            let s = ramp_scenario(h, mode, top)?;
+            let s = ramp_scenario(h, mode, top, &a.light, a.camera_yaw)?;
             let log = fly(&s, &HilOptions { cpu_scale: Some(a.cpu_scale), ..HilOptions::default() }, a.quiet)?;
             let sum = log.summary();
             let v = sum.v_max_m_s;
@@ -581,7 +604,14 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
     if let Some(p) = &a.json {
         write_json(
             p,
-            &VmaxReport { points, thesis_over_d: 2.9, px4flow_over_d: 4.0 * 400.0 / 667.0, cpu_scale: a.cpu_scale },
+            &VmaxReport {
+                points,
+                thesis_over_d: 2.9,
+                px4flow_over_d: 4.0 * 400.0 / 667.0,
+                cpu_scale: a.cpu_scale,
+                light: a.light.clone(),
+                camera_yaw_deg: a.camera_yaw,
+            },
         )?;
     }
     Ok(())

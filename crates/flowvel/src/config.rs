@@ -242,6 +242,12 @@ pub struct PipelineCfg {
     pub topup_below: f64,
     /// Share of the frame interval after which top-up detection waits for a later frame.
     pub detect_fraction: f64,
+    /// A CPU too slow for the frame rate: while frames take more than
+    /// `load_high` of the frame interval the loop keeps fewer features (down
+    /// to `min_features`), and takes them back below `load_low`.
+    pub load_high: f64,
+    pub load_low: f64,
+    pub min_features: usize,
     pub imu_stale_ms: f64,
     pub sonar_stale_ms: f64,
     /// Largest accepted plane tilt, degrees.
@@ -263,6 +269,9 @@ impl Default for PipelineCfg {
             photometric: "none".into(),
             topup_below: 0.9,
             detect_fraction: 0.6,
+            load_high: 0.75,
+            load_low: 0.5,
+            min_features: 40,
             imu_stale_ms: 100.0,
             sonar_stale_ms: 400.0,
             max_tilt_deg: 60.0,
@@ -438,6 +447,12 @@ impl Config {
         if !(0.0..=1.0).contains(&q.detect_fraction) {
             p.push(format!("pipeline.detect_fraction = {}: 0..1", q.detect_fraction));
         }
+        if !(q.load_low > 0.0 && q.load_low < q.load_high && q.load_high.is_finite()) {
+            p.push(format!("pipeline.load_low = {}, load_high = {}: 0 < low < high", q.load_low, q.load_high));
+        }
+        if q.min_features < 8 || q.min_features > q.max_features {
+            p.push(format!("pipeline.min_features = {}: 8..max_features ({})", q.min_features, q.max_features));
+        }
         if !(q.imu_stale_ms > 0.0 && q.sonar_stale_ms > 0.0) {
             p.push("pipeline.imu_stale_ms / sonar_stale_ms: > 0".into());
         }
@@ -529,6 +544,7 @@ impl Config {
             },
             frame_interval_us: (1e6 / c.fps).round() as u64,
             detect_fraction: q.detect_fraction,
+            load: flowvel_runtime::LoadBudget { high: q.load_high, low: q.load_low, min_features: q.min_features },
             topup_below: q.topup_below,
             timing: flowvel_runtime::Timing::Measured { scale: 1.0 },
             camera: flowvel_runtime::CameraTiming {
