@@ -622,6 +622,22 @@ mod tests {
     use super::*;
 
     #[test]
+    fn camera_yaw_turns_the_mount_for_the_world_and_the_loop() {
+        let s = Scenario::parse("x", "[camera]\nyaw_deg = 180\n").unwrap();
+        // Image top towards the tail: the nose points down the image (+y_c).
+        let fwd = s.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
+        assert!((fwd - nalgebra::Vector3::y()).norm() < 1e-12, "{fwd}");
+        let t = s.true_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
+        assert!((t - fwd).norm() < 1e-12, "{t}");
+        let d = Scenario::parse("x", "").unwrap();
+        let fwd0 = d.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
+        assert!((fwd0 + nalgebra::Vector3::y()).norm() < 1e-12, "{fwd0}");
+        for bad in ["[camera]\nyaw_deg = 400\n", "[pipeline]\nmax_speed_m_s = 0\n"] {
+            assert!(Scenario::parse("x", bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
     fn builtins_parse_and_validate() {
         for (name, _) in BUILTIN {
             let s = Scenario::load(name).unwrap();

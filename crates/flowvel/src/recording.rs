@@ -17,13 +17,13 @@ pub struct RecordArgs {
     /// 0: none).
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub record_frames: u32,
-    /// Serve the same channels to the Foxglove app (Open connection >
-    /// Foxglove WebSocket, ws://ADDR) while running; localhost:8765 unless an
-    /// address is given. Bounded rate, never blocks the loop (feature `live`).
     /// Frames as lossless PNG (foxglove.CompressedImage on /camera/image/compressed): about a
     /// third of the size, encoded on the recorder's thread.
     #[arg(long)]
     pub record_png: bool,
+    /// Serve the same channels to the Foxglove app (Open connection >
+    /// Foxglove WebSocket, ws://ADDR) while running; localhost:8765 unless an
+    /// address is given. Bounded rate, never blocks the loop (feature `live`).
     #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765", value_name = "ADDR")]
     pub live: Option<std::net::SocketAddr>,
 }
