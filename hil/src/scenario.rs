@@ -584,9 +584,10 @@ impl Scenario {
     /// `[truth]`'s rotation about the body's axes and its lever arm.
     pub fn true_mount(&self) -> flowvel_core::CameraMount {
         let t = &self.truth;
-        let lever = t.lever_arm.unwrap_or(self.pipeline.lever_arm);
-        let yaw = nalgebra::Vector3::new(0.0, 0.0, -self.camera.yaw_deg.to_radians());
-        let mut m = flowvel_core::CameraMount::nadir_rotated(lever.into(), yaw);
+        let mut m = self.configured_mount();
+        if let Some(l) = t.lever_arm {
+            m.lever_body = l.into();
+        }
         let r = t.camera_rotation_deg.map(f64::to_radians);
         m.r_cam_body *= nalgebra::UnitQuaternion::from_euler_angles(r[0], r[1], r[2]).inverse();
         m

@@ -10,26 +10,33 @@ use flowvel_msgs::Clock;
 #[global_allocator]
 static A: flowvel_testkit::Counting = flowvel_testkit::Counting;
 
-#[test]
-fn steady_state_loop_does_not_allocate() {
-    let s = Scenario::load("canyon").unwrap();
-    let mut hil = Hil::build(&s, &HilOptions { duration_s: Some(6.0), ..Default::default() }).unwrap();
-    let mut in_loop = 0usize;
-    let mut frames = 0;
-    while hil.clock.now_us() < 6_000_000 {
+/// Steps the loop on a 1 ms grid until `end_us`; returns the allocations
+/// on this thread inside `Runtime::step` after `warm_us`, and the frames
+/// processed then.
+fn count_step_allocations(hil: &mut Hil, warm_us: u64, end_us: u64) -> (usize, usize) {
+    let (mut in_loop, mut frames) = (0usize, 0usize);
+    while hil.clock.now_us() < end_us {
         let now = hil.clock.now_us();
         hil.autopilot.run_until(now);
         hil.camera.run_until(now);
         let before = flowvel_testkit::thread_allocations();
         let out = hil.runtime.step(&mut hil.camera);
         let after = flowvel_testkit::thread_allocations();
-        if now > 2_000_000 {
+        if now > warm_us {
             in_loop += after - before;
             frames += usize::from(out.is_some());
         }
         hil.autopilot.read_incoming(now);
         hil.clock.advance(1000);
     }
+    (in_loop, frames)
+}
+
+#[test]
+fn steady_state_loop_does_not_allocate() {
+    let s = Scenario::load("canyon").unwrap();
+    let mut hil = Hil::build(&s, &HilOptions { duration_s: Some(6.0), ..Default::default() }).unwrap();
+    let (in_loop, frames) = count_step_allocations(&mut hil, 2_000_000, 6_000_000);
     assert!(frames > 100, "{frames} frames");
     assert!(hil.runtime.counters.fixes > 100);
     assert_eq!(in_loop, 0, "{in_loop} allocations in {frames} steady-state frames");
@@ -99,21 +106,7 @@ fn a_loop_short_of_time_does_not_allocate() {
     let s = Scenario::load("dash200").unwrap();
     let opts = HilOptions { duration_s: Some(4.0), cpu_scale: Some(8.0), modelled: true, ..Default::default() };
     let mut hil = Hil::build(&s, &opts).unwrap();
-    let (mut in_loop, mut frames) = (0usize, 0usize);
-    while hil.clock.now_us() < 4_000_000 {
-        let now = hil.clock.now_us();
-        hil.autopilot.run_until(now);
-        hil.camera.run_until(now);
-        let before = flowvel_testkit::thread_allocations();
-        let out = hil.runtime.step(&mut hil.camera);
-        let after = flowvel_testkit::thread_allocations();
-        if now > 1_500_000 {
-            in_loop += after - before;
-            frames += usize::from(out.is_some());
-        }
-        hil.autopilot.read_incoming(now);
-        hil.clock.advance(1000);
-    }
+    let (in_loop, frames) = count_step_allocations(&mut hil, 1_500_000, 4_000_000);
     assert!(frames > 300, "{frames} frames");
     assert!(hil.runtime.counters.target_cuts > 0, "the target was never lowered");
     assert!(hil.runtime.feature_target() < 100);

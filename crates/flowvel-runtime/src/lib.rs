@@ -851,7 +851,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
         let cell = per_px * self.fs.cell_px() as f64;
         if cell > 0.0 && cell.is_finite() {
-            (left / cell).floor().max(1.0).min(usize::MAX as f64 / 2.0) as usize
+            (left / cell).floor().max(1.0) as usize
         } else {
             usize::MAX
         }
@@ -950,33 +950,13 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             Some((g, v)) => {
                 let v = v.unwrap_or_else(Vector3::zeros);
                 let solver = &self.solver;
-                // Rolling shutter: a point that moves down the image by dy
-                // rows is seen readout x dy / height later in the next frame
-                // than where it was in this one, so its interval is longer
-                // (shorter moving up): dt' = dt + rs dy with dy = r dt' for
-                // an image speed of r rows/s, so dt' = dt / (1 - rs r). At
-                // 40 px a frame over a 480-row, 4 ms readout that is 7 % of
-                // the flow, past the fine levels' acceptance radius; at 200
-                // px a frame in the binned mode a third. One fixed-point
-                // pass after the closed form takes up the curvature.
+                // Rolling shutter: each row is read `rs` after the one above.
                 let rs = if self.cfg.camera.per_row {
                     self.cfg.camera.readout_us * 1e-6 / f64::from(self.cfg.intrinsics.height.max(1))
                 } else {
                     0.0
                 };
-                self.fs
-                    .track(|p| {
-                        let q = solver.predict(p, &v, &g, dt);
-                        if rs == 0.0 || dt <= 0.0 {
-                            return q;
-                        }
-                        let r = f64::from(q[1] - p[1]) / dt;
-                        let dt_row = dt / (1.0 - rs * r).clamp(0.5, 2.0);
-                        let q = solver.predict(p, &v, &g, dt_row);
-                        let dt_row = (dt + rs * f64::from(q[1] - p[1])).clamp(0.5 * dt, 2.0 * dt);
-                        solver.predict(p, &v, &g, dt_row)
-                    })
-                    .map(|t| t.len())
+                self.fs.track(|p| solver.predict_rolling(p, &v, &g, dt, rs)).map(|t| t.len())
             }
             None => self.fs.track(|p| p).map(|t| t.len()),
         };

@@ -276,6 +276,34 @@ impl FixSolver {
         })
     }
 
+    /// [`FixSolver::predict`] for a rolling shutter that reads each row
+    /// `rs_per_row` s after the one above (0: a global shutter). A point
+    /// that moves down the image by dy rows is seen rs dy later in the next
+    /// frame than where it was in this one, so its interval is longer
+    /// (shorter moving up): dt' = dt + rs dy with dy = r dt' for an image
+    /// speed of r rows/s, so dt' = dt / (1 - rs r). At 40 px a frame over a
+    /// 480-row, 4.7 ms readout that is 7 % of the flow, past the fine
+    /// levels' acceptance radius; at 200 px a frame in the binned mode a
+    /// third. One fixed-point pass after the closed form takes up the
+    /// curvature.
+    pub fn predict_rolling(
+        &self,
+        p: [f32; 2],
+        v_cam: &Vector3<f64>,
+        g: &Geometry,
+        dt: f64,
+        rs_per_row: f64,
+    ) -> [f32; 2] {
+        let q = self.predict(p, v_cam, g, dt);
+        if rs_per_row == 0.0 || dt <= 0.0 {
+            return q;
+        }
+        let r = f64::from(q[1] - p[1]) / dt;
+        let q = self.predict(p, v_cam, g, dt / (1.0 - rs_per_row * r).clamp(0.5, 2.0));
+        let dt_row = (dt + rs_per_row * f64::from(q[1] - p[1])).clamp(0.5 * dt, 2.0 * dt);
+        self.predict(p, v_cam, g, dt_row)
+    }
+
     /// Predicted pixel position after `dt` for a point at pixel `p`, from the
     /// forward model [8.4] in Euler sub-steps of at most about 8 px (at
     /// least two, at most 32): the field changes along a long path (a

@@ -256,6 +256,7 @@ pub struct PipelineCfg {
 
 impl Default for PipelineCfg {
     fn default() -> Self {
+        let load = flowvel_runtime::LoadBudget::default();
         Self {
             max_features: 100,
             reject: true,
@@ -269,9 +270,9 @@ impl Default for PipelineCfg {
             photometric: "none".into(),
             topup_below: 0.9,
             detect_fraction: 0.6,
-            load_high: 0.75,
-            load_low: 0.5,
-            min_features: 40,
+            load_high: load.high,
+            load_low: load.low,
+            min_features: load.min_features,
             imu_stale_ms: 100.0,
             sonar_stale_ms: 400.0,
             max_tilt_deg: 60.0,
