@@ -162,6 +162,11 @@ pub struct CameraSection {
     /// towards the tail, so forward flight moves the ground up the image,
     /// against the rolling shutter's readout). The loop is configured with it.
     pub yaw_deg: f64,
+    /// The image turned by the sensor's flips, deg: 0 or 180, as the
+    /// config's `camera.rotation` (default 180 there and here). The readout
+    /// starts at the image's new top; the world and the loop see the mount
+    /// turned by `yaw_deg + rotation`.
+    pub rotation: u32,
 }
 
 impl Default for CameraSection {
@@ -180,6 +185,7 @@ impl Default for CameraSection {
             gain_wobble: 0.0,
             gain_period_s: 5.0,
             yaw_deg: 0.0,
+            rotation: 180,
         }
     }
 }
@@ -562,6 +568,9 @@ impl Scenario {
         if !(self.camera.yaw_deg.is_finite() && self.camera.yaw_deg.abs() <= 360.0) {
             return Err(self.bad("camera.yaw_deg", "finite, within +-360 deg"));
         }
+        if !matches!(self.camera.rotation, 0 | 180) {
+            return Err(self.bad("camera.rotation", "0 or 180 (the sensor's flips)"));
+        }
         if tr.camera_rotation_deg.iter().any(|a| !(a.is_finite() && a.abs() <= 30.0)) {
             return Err(self.bad("truth.camera_rotation_deg", "each angle finite, within +-30 deg"));
         }
@@ -574,9 +583,11 @@ impl Scenario {
     }
 
     /// The mount the loop is configured with: the scenario's lever arm and
-    /// camera yaw (`mount.camera_yaw_deg`'s sign convention).
+    /// camera yaw plus the sensor's rotation (`mount.camera_yaw_deg`'s sign
+    /// convention; `Config::camera_mount` on the target).
     pub fn configured_mount(&self) -> flowvel_core::CameraMount {
-        let yaw = nalgebra::Vector3::new(0.0, 0.0, -self.camera.yaw_deg.to_radians());
+        let deg = self.camera.yaw_deg + f64::from(self.camera.rotation);
+        let yaw = nalgebra::Vector3::new(0.0, 0.0, -deg.to_radians());
         flowvel_core::CameraMount::nadir_rotated(self.pipeline.lever_arm.into(), yaw)
     }
 
@@ -624,16 +635,20 @@ mod tests {
 
     #[test]
     fn camera_yaw_turns_the_mount_for_the_world_and_the_loop() {
-        let s = Scenario::parse("x", "[camera]\nyaw_deg = 180\n").unwrap();
+        let s = Scenario::parse("x", "[camera]\nyaw_deg = 180\nrotation = 0\n").unwrap();
         // Image top towards the tail: the nose points down the image (+y_c).
         let fwd = s.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
         assert!((fwd - nalgebra::Vector3::y()).norm() < 1e-12, "{fwd}");
         let t = s.true_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
         assert!((t - fwd).norm() < 1e-12, "{t}");
+        // The default: mounted top to the nose, the sensor turns the image.
         let d = Scenario::parse("x", "").unwrap();
-        let fwd0 = d.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
+        let fwd_d = d.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
+        assert!((fwd_d - nalgebra::Vector3::y()).norm() < 1e-12, "{fwd_d}");
+        let u = Scenario::parse("x", "[camera]\nrotation = 0\n").unwrap();
+        let fwd0 = u.configured_mount().r_cam_body.transform_vector(&nalgebra::Vector3::x());
         assert!((fwd0 + nalgebra::Vector3::y()).norm() < 1e-12, "{fwd0}");
-        for bad in ["[camera]\nyaw_deg = 400\n", "[pipeline]\nmax_speed_m_s = 0\n"] {
+        for bad in ["[camera]\nyaw_deg = 400\n", "[camera]\nrotation = 90\n", "[pipeline]\nmax_speed_m_s = 0\n"] {
             assert!(Scenario::parse("x", bad).is_err(), "{bad}");
         }
     }
@@ -668,7 +683,7 @@ mod tests {
         assert!(e.contains("truth.lever_arm"), "{e}");
         let e = Scenario::parse("x", "[trajectory]\nrock_period_s = [0, 1, 1]\n").unwrap_err().to_string();
         assert!(e.contains("trajectory.rock_period_s"), "{e}");
-        let s = Scenario::parse("x", "[pipeline]\nlever_arm = [0.1, 0, 0]\n").unwrap();
+        let s = Scenario::parse("x", "[camera]\nrotation = 0\n[pipeline]\nlever_arm = [0.1, 0, 0]\n").unwrap();
         assert_eq!(s.true_mount(), flowvel_core::CameraMount::nadir([0.1, 0.0, 0.0].into()));
     }
 }

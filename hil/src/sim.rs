@@ -688,6 +688,8 @@ fn hil_metadata(s: &Scenario, opts: &HilOptions) -> Vec<(&'static str, String)> 
         ("version", env!("CARGO_PKG_VERSION").to_string()),
         ("scenario_name", s.name.clone()),
         ("scenario", s.source_text.clone()),
+        // Replay turns its frames the same way (absent in older recordings: 0).
+        ("camera_rotation", s.camera.rotation.to_string()),
     ];
     if let Some(r) = opts.reject {
         m.push(("reject", r.to_string()));

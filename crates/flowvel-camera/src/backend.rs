@@ -23,7 +23,7 @@ use std::os::fd::OwnedFd;
 use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
-use libcamera::camera::{ActiveCamera, CameraConfigurationStatus};
+use libcamera::camera::{ActiveCamera, CameraConfigurationStatus, Orientation};
 use libcamera::camera_manager::CameraManager;
 use libcamera::control::ControlList;
 use libcamera::controls;
@@ -82,6 +82,12 @@ pub fn capture(
     sensor.set_analog_crop(Rectangle { x, y, width: w, height: h });
     sensor.set_binning(2, 2);
     cfgs.set_sensor_configuration(sensor);
+    // Relative to the camera's mounting (its Rotation property); the Pi's
+    // pipeline turns the image with the sensor's flips, which reverse the
+    // readout (rpi/common/pipeline_base.cpp, RPiCameraConfiguration::validate
+    // and PipelineHandlerBase::configure), so row 0 stays the first read.
+    let wanted = if req.rotate_180 { Orientation::Rotate180 } else { Orientation::Rotate0 };
+    cfgs.set_orientation(wanted);
     let adjusted = match cfgs.validate() {
         CameraConfigurationStatus::Invalid => {
             return Err(CameraError::Unsupported { width: req.width, height: req.height, fps: req.fps, mode: req.mode })
@@ -89,6 +95,13 @@ pub fn capture(
         CameraConfigurationStatus::Valid => false,
         CameraConfigurationStatus::Adjusted => true,
     };
+    if cfgs.orientation() != wanted {
+        return Err(CameraError::Orientation {
+            requested: if req.rotate_180 { "turned 180 deg" } else { "unturned" },
+            offered: format!("{:?}", cfgs.orientation()),
+            fallback: if req.rotate_180 { 0 } else { 180 },
+        });
+    }
     let got = {
         let sc = cfgs.get(0).ok_or(CameraError::NoCamera)?;
         let format = Fourcc::from_u32(sc.get_pixel_format().fourcc());

@@ -37,11 +37,30 @@ pub struct StreamRequest {
     pub buffers: u32,
     /// Where the frame buffers come from (see [`BufferMemory`]).
     pub memory: BufferMemory,
+    /// The image turned 180 deg, by the sensor's flips (libcamera's
+    /// `Orientation::Rotate180`): the readout starts at the other edge of the
+    /// view, so row 0 of each frame is still read first. A camera that
+    /// cannot flip fails with [`CameraError::Orientation`].
+    pub rotate_180: bool,
 }
 
 impl StreamRequest {
     pub fn new(mode: SensorMode, width: u32, height: u32, fps: f64) -> Self {
-        Self { mode, width, height, fps, exposure_us: 0, gain: 0.0, buffers: 4, memory: BufferMemory::Auto }
+        Self {
+            mode,
+            width,
+            height,
+            fps,
+            exposure_us: 0,
+            gain: 0.0,
+            buffers: 4,
+            memory: BufferMemory::Auto,
+            rotate_180: false,
+        }
+    }
+    pub fn with_rotation_180(mut self, rotate_180: bool) -> Self {
+        self.rotate_180 = rotate_180;
+        self
     }
     pub fn with_memory(mut self, memory: BufferMemory) -> Self {
         self.memory = memory;
@@ -133,6 +152,11 @@ pub enum CameraError {
     Unsupported { width: u32, height: u32, fps: f64, mode: SensorMode },
     #[error("no frame within {0} s")]
     Timeout(f64),
+    #[error(
+        "the camera cannot give the image {requested} (it offers {offered}; the Pi turns it with the sensor's flips): \
+         set camera.rotation = {fallback} and keep mount.camera_yaw_deg as the camera is mounted"
+    )]
+    Orientation { requested: &'static str, offered: String, fallback: u32 },
 }
 
 /// Running interval statistics (Welford).

@@ -210,6 +210,26 @@ impl Intrinsics {
     pub fn footprint_at_unit_distance(&self) -> (f64, f64) {
         (f64::from(self.width) / self.fx, f64::from(self.height) / self.fy)
     }
+
+    /// The same camera with its image turned 180 deg about the optical axis
+    /// (the sensor read out from the other corner: `camera.rotation = 180`).
+    /// A ray (x, y) is seen at (-x, -y): pixel (u, v) moves to
+    /// (W-1-u, H-1-v), the principal point with it; radial terms are even
+    /// and stay, the tangential p1, p2 change sign.
+    pub fn rotated_180(&self) -> Self {
+        let distortion = self.distortion.map(|d| match d {
+            Distortion::RadTan { k1, k2, p1, p2, k3, k4, k5, k6 } => {
+                Distortion::RadTan { k1, k2, p1: -p1, p2: -p2, k3, k4, k5, k6 }
+            }
+            e @ Distortion::Equidistant { .. } => e,
+        });
+        Self {
+            cx: f64::from(self.width) - 1.0 - self.cx,
+            cy: f64::from(self.height) - 1.0 - self.cy,
+            distortion,
+            ..*self
+        }
+    }
 }
 
 #[cfg(test)]
@@ -222,6 +242,24 @@ mod tests {
         k.cy = 240.0;
         k.distortion = Some(distortion);
         k
+    }
+
+    #[test]
+    fn a_camera_turned_180_sees_every_ray_at_the_opposite_pixel() {
+        let mut k =
+            k500(Distortion::RadTan { k1: -0.2, k2: 0.05, p1: 0.003, p2: -0.002, k3: 0.01, k4: 0.0, k5: 0.0, k6: 0.0 });
+        k.cx = 331.5;
+        k.cy = 233.25;
+        let r = k.rotated_180();
+        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4), (0.61, 0.45)] {
+            let p = k.project(Vector2::new(x, y));
+            let q = r.project(Vector2::new(-x, -y));
+            assert!((q.x - (639.0 - p.x)).abs() < 1e-9 && (q.y - (479.0 - p.y)).abs() < 1e-9, "{p} {q}");
+        }
+        assert_eq!(r.rotated_180(), k);
+        let f = Intrinsics { distortion: Some(Distortion::Equidistant { k1: 0.1, k2: 0.0, k3: 0.0, k4: 0.0 }), ..k };
+        let (p, q) = (f.project(Vector2::new(0.4, 0.1)), f.rotated_180().project(Vector2::new(-0.4, -0.1)));
+        assert!((q.x - (639.0 - p.x)).abs() < 1e-9 && (q.y - (479.0 - p.y)).abs() < 1e-9);
     }
 
     fn round_trips(k: &Intrinsics) {

@@ -13,6 +13,7 @@ pub fn request(cfg: &Config) -> StreamRequest {
     StreamRequest::new(mode, c.width, c.height, c.fps)
         .with_exposure(c.exposure_us, c.gain)
         .with_memory(BufferMemory::parse(&c.buffer_memory).unwrap_or_default())
+        .with_rotation_180(c.rotation == 180)
 }
 
 /// Opens the camera, captures for `seconds`, and reports what it configured and delivered.

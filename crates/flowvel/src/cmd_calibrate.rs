@@ -85,11 +85,14 @@ struct JsonOut<'a> {
 }
 
 /// Prints the calibration against the configured mount (and the truth if
-/// known), writes `--json` and `--write-config`.
+/// known), writes `--json` and `--write-config`. The mounts are the
+/// delivered image's; `rotation` (the sensor's, deg) comes off their yaw
+/// for the `[mount]` fields, which describe the camera as mounted.
 pub fn report_and_write(
     source: &str,
     obs: &[MountObs],
     configured: &CameraMount,
+    rotation: u32,
     truth: Option<&CameraMount>,
     json: Option<&Path>,
     write_config: Option<&Path>,
@@ -102,10 +105,12 @@ pub fn report_and_write(
         "  excitation       body rate RMS roll {:.1}  pitch {:.1}  yaw {:.1} deg/s; swept {:.0} {:.0} {:.0} deg",
         e.rate_rms_deg_s[0], e.rate_rms_deg_s[1], e.rate_rms_deg_s[2], e.swept_deg[0], e.swept_deg[1], e.swept_deg[2]
     );
-    let cfg0 = MountCfg::from_mount(configured);
-    let cfg1 = MountCfg::from_mount(&cal.mount);
-    let rot = |m: &CameraMount| m.rotation_from_nadir().map(f64::to_degrees);
-    let (r0, r1) = (rot(configured), rot(&cal.mount));
+    let fields = |m: &CameraMount| MountCfg::from_mount(m).turned(-f64::from(rotation));
+    let cfg0 = fields(configured);
+    let cfg1 = fields(&cal.mount);
+    // As the [mount] fields: roll, pitch, yaw (yaw positive turns the image clockwise).
+    let rot = |m: &MountCfg| [m.camera_roll_deg, m.camera_pitch_deg, m.camera_yaw_deg];
+    let (r0, r1) = (rot(&cfg0), rot(&cfg1));
     for k in 0..3 {
         let axis = ["x", "y", "z"][k];
         let seen = if cal.lever_observed[k] { "" } else { "  (not observable: configured value kept)" };
@@ -137,7 +142,7 @@ pub fn report_and_write(
         cal.gyro_bias[2] * 1e3
     );
     if let Some(t) = truth {
-        let rt = rot(t);
+        let rt = rot(&fields(t));
         let angle = (cal.mount.r_cam_body.inverse() * t.r_cam_body).angle().to_degrees();
         let dl = (cal.mount.lever_body - t.lever_body) * 1e3;
         println!(
@@ -172,7 +177,7 @@ pub fn report_and_write(
             calibration: &cal,
             configured: cfg0,
             calibrated: cfg1.clone(),
-            truth: truth.map(MountCfg::from_mount),
+            truth: truth.map(fields),
             caveats: cal.caveats(),
         };
         let text = serde_json::to_string_pretty(&out)?;
@@ -217,7 +222,7 @@ fn from_recording(p: &Path, m: &MountArgs) -> Result<()> {
         export_folder: None,
         quiet: m.quiet,
     };
-    let (cfg, scenario) = crate::cmd_replay::loop_config(&rec, &args)?;
+    let (cfg, scenario, rotation) = crate::cmd_replay::loop_config(&rec, &args)?;
     let configured = cfg.mount;
     let mut obs = Vec::new();
     let pb = crate::cmd_hil::progress_bar(m.quiet, "replay");
@@ -239,6 +244,7 @@ fn from_recording(p: &Path, m: &MountArgs) -> Result<()> {
         &format!("recording {}", p.display()),
         &obs,
         &configured,
+        rotation,
         truth.as_ref(),
         m.json.as_deref(),
         m.write_config.as_deref(),
@@ -264,6 +270,7 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
                 &format!("scenario `{}`", s.name),
                 &obs,
                 &configured,
+                s.camera.rotation,
                 Some(&truth),
                 m.json.as_deref(),
                 m.write_config.as_deref(),

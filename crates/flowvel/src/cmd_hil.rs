@@ -488,11 +488,15 @@ pub struct VmaxArgs {
     #[arg(long, default_value = "daylight")]
     pub light: String,
     /// The camera's mount yaw, deg (`mount.camera_yaw_deg`): 0 puts the
-    /// image top towards the nose, so forward flight moves the ground down
-    /// the image with the rolling shutter's readout and each row sees more
-    /// motion; 180 moves it up the image, against the readout.
+    /// (unturned) image top towards the nose.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub camera_yaw: f64,
+    /// The sensor's image rotation, deg (`camera.rotation`, 0 or 180). With
+    /// yaw + rotation = 0 forward flight moves the ground down the image,
+    /// with the rolling shutter's readout, and each row sees more motion;
+    /// at 180 (the default) up the image, against the readout.
+    #[arg(long, default_value_t = 180)]
+    pub rotation: u32,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -520,13 +524,15 @@ struct VmaxReport {
     cpu_scale: f64,
     light: String,
     camera_yaw_deg: f64,
+    rotation_deg: u32,
 }
 
 /// A straight speed ramp at height `h` in mode `mode`.
-pub fn ramp_scenario(h: f64, mode: SensorMode, top: f64, light: &str, yaw_deg: f64) -> Result<Scenario> {
+pub fn ramp_scenario(h: f64, mode: SensorMode, top: f64, light: &str, yaw_deg: f64, rotation: u32) -> Result<Scenario> {
     let mut s = Scenario::load("fast")?;
     s.camera.light = light.to_string();
     s.camera.yaw_deg = yaw_deg;
+    s.camera.rotation = rotation;
     s.name = format!("vmax-{}-{h}m", mode.name());
     s.camera.mode = mode;
     s.camera.fps = match mode {
@@ -566,12 +572,12 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
     for &h in &a.height {
         anyhow::ensure!(h.is_finite() && (0.3..=7.0).contains(&h), "--height {h}: the sonar measures 0.3 to 7 m");
         for &mode in &modes {
-            let s0 = ramp_scenario(h, mode, 1.0, &a.light, a.camera_yaw)?;
+            let s0 = ramp_scenario(h, mode, 1.0, &a.light, a.camera_yaw, a.rotation)?;
             let f = mode.focal_px(s0.camera.width);
             let bound = s0.camera.fps * f64::from(s0.camera.width) / f * h;
             // Ramp to 1.3x the image-crossing bound: failure comes before.
             let top = (1.3 * bound).min(40.0);
-            let s = ramp_scenario(h, mode, top, &a.light, a.camera_yaw)?;
+            let s = ramp_scenario(h, mode, top, &a.light, a.camera_yaw, a.rotation)?;
             let log = fly(&s, &HilOptions { cpu_scale: Some(a.cpu_scale), ..HilOptions::default() }, a.quiet)?;
             let sum = log.summary();
             let v = sum.v_max_m_s;
@@ -611,6 +617,7 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
                 cpu_scale: a.cpu_scale,
                 light: a.light.clone(),
                 camera_yaw_deg: a.camera_yaw,
+                rotation_deg: a.rotation,
             },
         )?;
     }

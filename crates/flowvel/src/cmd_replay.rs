@@ -77,19 +77,25 @@ fn apply_sets(mut text: String, sets: &[String]) -> Result<String> {
     Ok(text)
 }
 
-/// The loop a recording asks for, with the command line's changes.
-pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>)> {
+/// The loop a recording asks for, with the command line's changes, the
+/// scenario of a HIL recording, and the sensor's image rotation, deg (the
+/// loop's mount includes it; a folder's mount is the delivered image's, 0).
+pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>, u32)> {
     let meta = |k: &str| rec.metadata.get(k).cloned();
+    // The frames were turned as they were recorded, whatever a config says
+    // now; a recording without the key predates the rotation (0).
+    let recorded = format!("camera.rotation={}", recorded_rotation(rec)?);
     match meta("source").as_deref() {
         Some("hil") => {
             let text = meta("scenario").filter(|t| !t.is_empty()).context("the HIL recording carries no scenario")?;
-            let text = apply_sets(text, &a.set)?;
+            let text = apply_sets(set_toml(&text, &recorded)?, &a.set)?;
             let name = meta("scenario_name").unwrap_or_else(|| "recorded".into());
             let s = Scenario::parse(&name, &text)?;
             let flag = |k: &str| meta(k).and_then(|v| v.parse::<bool>().ok());
             let opts =
                 HilOptions { reject: flag("reject"), rs_compensation: flag("rs_compensation"), ..Default::default() };
-            Ok((flowvel_hil::sim::runtime_config(&s, &opts)?, Some(s)))
+            let rotation = s.camera.rotation;
+            Ok((flowvel_hil::sim::runtime_config(&s, &opts)?, Some(s), rotation))
         }
         Some("run") | Some("folder") | None => {
             let text = match (&a.config, meta("config")) {
@@ -97,14 +103,25 @@ pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Op
                 (None, Some(t)) => t,
                 (None, None) => crate::config::DEFAULT_TOML.to_string(),
             };
-            let cfg = Config::parse(&apply_sets(text, &a.set)?)?;
+            let cfg = Config::parse(&apply_sets(set_toml(&text, &recorded)?, &a.set)?)?;
             let mut rt = cfg.runtime()?;
+            let mut rotation = cfg.camera.rotation;
             if let Some(m) = &rec.folder {
                 rt = folder_config(rt, m).map_err(|e| anyhow::anyhow!(e))?;
+                rotation = 0;
             }
-            Ok((rt, None))
+            Ok((rt, None, rotation))
         }
         Some(other) => bail!("recording from `{other}`: this version reads hil, run and folder recordings"),
+    }
+}
+
+/// The sensor's image rotation a recording's frames were made with (its
+/// `camera_rotation` metadata; absent: 0, recordings from before it).
+pub fn recorded_rotation(rec: &Recording) -> Result<u32> {
+    match rec.metadata.get("camera_rotation") {
+        None => Ok(0),
+        Some(v) => v.parse().with_context(|| format!("the recording's camera_rotation `{v}` is not a number")),
     }
 }
 
@@ -115,7 +132,7 @@ pub fn read_input(p: &std::path::Path) -> Result<Recording> {
 
 pub fn run(a: &ReplayArgs) -> Result<()> {
     let rec = read_input(&a.input)?;
-    let (cfg, scenario) = loop_config(&rec, a)?;
+    let (cfg, scenario, rotation) = loop_config(&rec, a)?;
     if let Some(dir) = &a.export_folder {
         let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));
         let n = flowvel_record::folder::write(&rec, &meta, dir)?;
@@ -127,6 +144,7 @@ pub fn run(a: &ReplayArgs) -> Result<()> {
         ("replay_of", rec.source.clone()),
         ("scenario", scenario.as_ref().map(|s| s.source_text.clone()).unwrap_or_default()),
         ("scenario_name", scenario.as_ref().map(|s| s.name.clone()).unwrap_or_default()),
+        ("camera_rotation", rotation.to_string()),
     ];
     let opts = ReplayOptions { record: a.record.options(), scenario, metadata };
     let pb = progress_bar(a.quiet, "replay");

@@ -51,8 +51,12 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let recorder = match a.record.options() {
         Some(o) => {
             let text = std::fs::read_to_string(&a.config).unwrap_or_default();
-            let meta =
-                [("source", "run".to_string()), ("version", env!("CARGO_PKG_VERSION").to_string()), ("config", text)];
+            let meta = [
+                ("source", "run".to_string()),
+                ("version", env!("CARGO_PKG_VERSION").to_string()),
+                ("config", text),
+                ("camera_rotation", cfg.camera.rotation.to_string()),
+            ];
             Some(std::rc::Rc::new(flowvel_record::Recorder::start(&o, &meta)?))
         }
         None => None,

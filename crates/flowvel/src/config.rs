@@ -65,6 +65,13 @@ pub struct CameraCfg {
     /// nothing to allocate from), "allocator" or "memfd" (CPU-filled
     /// pipelines only, such as libcamera's virtual camera).
     pub buffer_memory: String,
+    /// The image turned by the sensor, deg: 0 or 180 (the default). 180
+    /// reads each frame out from the tail's edge with the documented mount,
+    /// against forward flight's image motion: at 1 m binned the ground
+    /// stays in view between frames up to 40 m/s instead of 18 (README,
+    /// "Pi-class budget"). The loop's mount is `mount.camera_yaw_deg` plus
+    /// this; intrinsics are given at rotation 0 and turned with it.
+    pub rotation: u32,
 }
 
 impl Default for CameraCfg {
@@ -87,6 +94,7 @@ impl Default for CameraCfg {
             queue: 2,
             readout_us: 0.0,
             buffer_memory: "auto".into(),
+            rotation: 180,
         }
     }
 }
@@ -98,7 +106,8 @@ pub struct SonarCfg {
     pub bus: String,
     /// 7-bit address (0x70 = 112 by default).
     pub address: u8,
-    /// T2: sonar origin relative to the camera, camera axes, m.
+    /// T2: sonar origin relative to the camera, camera axes at
+    /// `camera.rotation = 0`, m.
     pub offset_m: [f64; 3],
     /// Half opening of the beam, degrees.
     pub cone_deg: f64,
@@ -202,6 +211,14 @@ impl MountCfg {
     pub fn mount(&self) -> CameraMount {
         let rpy = Vector3::new(self.camera_roll_deg, self.camera_pitch_deg, -self.camera_yaw_deg).map(f64::to_radians);
         CameraMount::nadir_rotated(Vector3::from(self.lever_arm_m), rpy)
+    }
+
+    /// The same mount with the image turned by `deg` more about the optical
+    /// axis (the sensor's rotation): `camera.rotation` goes in with +, and
+    /// comes out of a mount measured on the delivered image with -.
+    pub fn turned(&self, deg: f64) -> Self {
+        let yaw = (self.camera_yaw_deg + deg + 180.0).rem_euclid(360.0) - 180.0;
+        Self { camera_yaw_deg: if deg == 0.0 { self.camera_yaw_deg } else { yaw }, ..self.clone() }
     }
 
     /// The fields that describe `m` (inverse of [`MountCfg::mount`]).
@@ -342,6 +359,9 @@ impl Config {
         if !(c.readout_us.is_finite() && (0.0..=100_000.0).contains(&c.readout_us)) {
             p.push(format!("camera.readout_us = {}: 0 (the mode's) .. 100000", c.readout_us));
         }
+        if !matches!(c.rotation, 0 | 180) {
+            p.push(format!("camera.rotation = {}: 0 or 180 (the sensor flips; 90 and 270 it cannot)", c.rotation));
+        }
         if c.queue == 0 || c.queue > 8 {
             p.push(format!("camera.queue = {}: 1..8", c.queue));
         }
@@ -473,7 +493,7 @@ impl Config {
             let k = crate::intrinsics::load(file, None)
                 .and_then(|cal| cal.scaled_to(mode, c.width, c.height))
                 .map_err(|e| anyhow::anyhow!("camera.intrinsics_file: {e:#}"))?;
-            return Ok(k);
+            return Ok(self.turned(k));
         }
         let mut k = if c.fx > 0.0 {
             Intrinsics { fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy, width: c.width, height: c.height, distortion: None }
@@ -489,7 +509,34 @@ impl Config {
             });
         }
         k.validate().map_err(|e| anyhow::anyhow!("camera intrinsics: {e}"))?;
-        Ok(k)
+        Ok(self.turned(k))
+    }
+
+    /// Intrinsics given at rotation 0 (as calibration tools capture by
+    /// default), for the image as the camera delivers it.
+    fn turned(&self, k: Intrinsics) -> Intrinsics {
+        if self.camera.rotation == 180 {
+            k.rotated_180()
+        } else {
+            k
+        }
+    }
+
+    /// T2 in the axes of the image the loop sees: `sonar.offset_m` is in
+    /// the camera's axes at rotation 0, and a 180 deg turn negates x and y.
+    fn sonar_offset(&self) -> Vector3<f64> {
+        let [x, y, z] = self.sonar.offset_m;
+        if self.camera.rotation == 180 {
+            Vector3::new(-x, -y, z)
+        } else {
+            Vector3::new(x, y, z)
+        }
+    }
+
+    /// The mount of the image the loop sees: `[mount]` (the camera as it is
+    /// mounted) with the sensor's `camera.rotation` added to its yaw.
+    pub fn camera_mount(&self) -> CameraMount {
+        self.mount.turned(f64::from(self.camera.rotation)).mount()
     }
 
     /// What optical flow must cover (see [`flowvel_mavlink::FlowLimits`]).
@@ -517,15 +564,12 @@ impl Config {
     pub fn runtime(&self) -> Result<RuntimeConfig> {
         let c = &self.camera;
         let q = &self.pipeline;
-        let mount = self.mount.mount();
+        let mount = self.camera_mount();
         let solve = SolveConfig { max_tilt: q.max_tilt_deg.to_radians(), ..SolveConfig::default() };
         Ok(RuntimeConfig {
             intrinsics: self.intrinsics()?,
             mount,
-            sonar_mount: SonarMount::along_optical_axis(
-                Vector3::from(self.sonar.offset_m),
-                self.sonar.cone_deg.to_radians(),
-            ),
+            sonar_mount: SonarMount::along_optical_axis(self.sonar_offset(), self.sonar.cone_deg.to_radians()),
             features: FeatureSetParams {
                 max_features: q.max_features,
                 // check() has named an unknown photometric model already.
@@ -626,6 +670,28 @@ mod tests {
         let c = Config::parse(DEFAULT_TOML).unwrap();
         assert_eq!(c, Config::default());
         c.runtime().unwrap();
+    }
+
+    #[test]
+    fn the_sensor_rotation_turns_the_mount_the_intrinsics_and_the_sonar_offset() {
+        let t =
+            "[camera]\nfx = 520.0\nfy = 521.0\ncx = 330.0\ncy = 250.0\ndistortion = [0.1, 0.0, 0.002, -0.001, 0.0]\n";
+        let (r0, r180) = (Config::parse(&format!("{t}rotation = 0\n")).unwrap(), Config::parse(t).unwrap());
+        assert_eq!(r180.camera.rotation, 180, "the default");
+        // Mounted image top to the nose: turned, the nose is at the image bottom (+y_c).
+        let nose = |c: &Config| c.runtime().unwrap().mount.r_cam_body.transform_vector(&Vector3::x());
+        assert!((nose(&r0) + Vector3::y()).norm() < 1e-12 && (nose(&r180) - Vector3::y()).norm() < 1e-12);
+        let (k0, k1) = (r0.intrinsics().unwrap(), r180.intrinsics().unwrap());
+        assert_eq!((k1.cx, k1.cy), (639.0 - 330.0, 479.0 - 250.0));
+        assert_eq!(k1, k0.rotated_180());
+        let s = |c: &Config| c.runtime().unwrap().sonar_mount.offset_cam;
+        assert_eq!((s(&r0), s(&r180)), (Vector3::new(0.03, 0.0, 0.0), Vector3::new(-0.03, 0.0, 0.0)));
+        // The [mount] fields stay the camera's as mounted: turning back undoes it.
+        let m = MountCfg { camera_yaw_deg: 12.0, ..MountCfg::default() };
+        assert!((m.turned(180.0).turned(-180.0).camera_yaw_deg - 12.0).abs() < 1e-9);
+        assert!((m.turned(180.0).camera_yaw_deg + 168.0).abs() < 1e-9);
+        let e = Config::parse("[camera]\nrotation = 90\n").unwrap_err().to_string();
+        assert!(e.contains("camera.rotation"), "{e}");
     }
 
     #[test]

@@ -729,7 +729,8 @@ mod tests {
         assert_eq!(c.camera.distortion_model, "equidistant");
         assert_eq!(c.camera.fx, k.fx);
         assert_eq!(c.camera.cy, k.cy);
-        assert_eq!(c.intrinsics().unwrap(), k);
+        // Given at rotation 0, used for the image the sensor turns (camera.rotation = 180).
+        assert_eq!(c.intrinsics().unwrap(), k.rotated_180());
         // Every comment line of the documented file is still there, and nothing else moved.
         let comments = |t: &str| t.lines().filter(|l| l.trim_start().starts_with('#')).count();
         assert_eq!(comments(&out), comments(text));
@@ -755,7 +756,7 @@ mod tests {
         let k = c.intrinsics().unwrap();
         let want =
             load(&fixture("ros_ost_rational.yaml"), None).unwrap().scaled_to(SensorMode::Binned, 640, 480).unwrap();
-        assert_eq!(k, want);
+        assert_eq!(k, want.rotated_180());
         c.runtime().unwrap();
         std::fs::write(&cfg, "[camera]\nintrinsics_file = \"nothing.yaml\"\n").unwrap();
         let e = format!("{:#}", crate::config::Config::load(&cfg).unwrap().intrinsics().unwrap_err());
