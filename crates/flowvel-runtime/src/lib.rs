@@ -16,8 +16,6 @@ pub mod publish;
 pub mod state;
 pub mod timing;
 
-use std::time::Instant;
-
 use embedded_hal::i2c::I2c;
 use flowvel_core::frames::ground_normal_cam;
 use flowvel_core::{CameraMount, Intrinsics, RejectConfig, SolveConfig, SonarMount};
@@ -34,7 +32,7 @@ pub use filter::{FilterConfig, FilterState, FilterStats, VelocityFilter, Verdict
 pub use pipeline::{FixError, FixSolver, Latched, OpticalFix};
 pub use publish::{PublishConfig, PublishStats, Publisher};
 pub use state::InertialHistory;
-pub use timing::{CostModel, Histogram, Stage, StageTimes, Summary, Timing, Work};
+pub use timing::{CostModel, Histogram, Mark, Stage, StageTimes, Summary, Timing, Work};
 
 /// A frame as the source delivers it.
 #[derive(Debug, Clone, Copy)]
@@ -558,10 +556,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     /// The time a stage took, µs: measured (times the scale) or modelled
     /// from its work; modelled time also accrues to the step.
-    fn stage_us(&mut self, since: Instant, work: Work) -> u64 {
+    fn stage_us(&mut self, since: Mark, work: Work) -> u64 {
         match self.cfg.timing {
-            Timing::Free => (since.elapsed().as_secs_f64() * 1e6) as u64,
-            Timing::Measured { scale } => (since.elapsed().as_secs_f64() * 1e6 * scale) as u64,
+            Timing::Free => since.wall_us() as u64,
+            Timing::Measured { scale } => since.scaled_us(scale) as u64,
             Timing::Modelled { model, scale } => {
                 let us = model.cost_us(work) * scale;
                 self.step_cost_us += us;
@@ -572,18 +570,18 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     /// Compute time of this step so far as the loop's clock sees it (zero in
     /// deterministic runs).
-    fn on_clock(&self, since: Instant) -> u64 {
+    fn on_clock(&self, since: Mark) -> u64 {
         match self.cfg.timing {
             Timing::Free => 0,
-            Timing::Measured { scale } => (since.elapsed().as_secs_f64() * 1e6 * scale) as u64,
+            Timing::Measured { scale } => since.scaled_us(scale) as u64,
             Timing::Modelled { .. } => self.step_cost_us as u64,
         }
     }
 
     /// Time of this step so far for the timing figures (measured even in deterministic runs).
-    fn elapsed_us(&self, since: Instant) -> u64 {
+    fn elapsed_us(&self, since: Mark) -> u64 {
         match self.cfg.timing {
-            Timing::Free => (since.elapsed().as_secs_f64() * 1e6) as u64,
+            Timing::Free => since.wall_us() as u64,
             _ => self.on_clock(since),
         }
     }
@@ -686,7 +684,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     /// One pass of the loop: inputs, then the newest frame if there is one.
     pub fn step(&mut self, frames: &mut impl FrameSource) -> Option<FrameOutcome> {
-        let start = Instant::now();
+        let start = Mark::now(&self.cfg.timing);
         self.step_cost_us = 0.0;
         self.poll_inputs();
         let now = self.clock.now_us();
@@ -723,7 +721,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         FrameOutcome::NoFix(why)
     }
 
-    fn process_frame(&mut self, f: &Frame<'_>, start: Instant) -> FrameOutcome {
+    fn process_frame(&mut self, f: &Frame<'_>, start: Mark) -> FrameOutcome {
         self.counters.frames += 1;
         // Stages that do not run this frame (detection, solve) show 0, not the last value.
         self.times.last_us = [0; 7];
@@ -756,7 +754,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             }
         }
 
-        let t = Instant::now();
+        let t = Mark::now(&self.cfg.timing);
         // Fine levels only while the prediction is good to a few pixels.
         let predicted = self.cfg.predict
             && self.filter.sigma_at(t1, &self.hist).is_some_and(|sig| {
@@ -786,7 +784,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         // Top up within budget; tracking never waits for detection, but when
         // it is starving the frame is spent on detection (the next frame is
         // dropped by the camera and counted there).
-        let t = Instant::now();
+        let t = Mark::now(&self.cfg.timing);
         let budget = self.cfg.frame_interval_us as f64 * self.cfg.detect_fraction;
         let n = self.fs.features().len();
         let target = self.fs.target();
@@ -817,7 +815,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         }
         self.fs.advance();
 
-        let t = Instant::now();
+        let t = Mark::now(&self.cfg.timing);
         let outcome = match outcome {
             Ok(fix) => self.judge_and_publish(fix, start),
             Err(why) => {
@@ -843,7 +841,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     /// detection: the pyramid's cost per pixel this frame times
     /// `DETECT_PER_PYRAMID_PX`). Unlimited when compute takes no time on
     /// the loop's clock (deterministic runs stay as they were).
-    fn full_pass_cells(&self, start: Instant, pyr_us_per_px: f64) -> usize {
+    fn full_pass_cells(&self, start: Mark, pyr_us_per_px: f64) -> usize {
         if matches!(self.cfg.timing, Timing::Free) {
             return usize::MAX;
         }
@@ -891,7 +889,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     }
 
     /// The filter's verdict on a fix; only what it accepts is published.
-    fn judge_and_publish(&mut self, fix: OpticalFix, start: Instant) -> FrameOutcome {
+    fn judge_and_publish(&mut self, fix: OpticalFix, start: Mark) -> FrameOutcome {
         let verdict = self.filter.offer(fix.t_mid_us, &fix.v_ned, &fix.cov_ned, !fix.ambiguous, &self.hist);
         match verdict {
             Verdict::Pending => self.no_fix(NoFix::AwaitingConsensus),
@@ -940,7 +938,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             }
         });
 
-        let t = Instant::now();
+        let t = Mark::now(&self.cfg.timing);
         let dt = (t1 - t0) as f64 * 1e-6;
         let geom = match (&latched, self.cfg.predict, distance) {
             (Some(l), true, Some(_)) => self.solver.geometry(l).ok().map(|g| (g, l.v_cam_pred)),
@@ -983,7 +981,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         if distance.is_none() {
             return Err(NoFix::NoHeight);
         }
-        let t = Instant::now();
+        let t = Mark::now(&self.cfg.timing);
         let rows = (self.cfg.camera.per_row && self.cfg.camera.readout_us > 0.0).then_some(pipeline::RowTimes {
             camera: self.cfg.camera,
             stamp0_us: self.stamps.0,
@@ -1005,7 +1003,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     /// Latency compensation and sending: the fix (valid at mid-interval)
     /// plus the IMU's velocity change since then gives the velocity now.
-    fn publish(&mut self, fix: OpticalFix, start: Instant) -> FrameOutcome {
+    fn publish(&mut self, fix: OpticalFix, start: Mark) -> FrameOutcome {
         // The freshest IMU first: samples that arrived while this frame was processed.
         self.drain_link();
         let t_pub = self.clock.now_us() + self.on_clock(start);

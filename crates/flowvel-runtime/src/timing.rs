@@ -1,6 +1,8 @@
 //! Per-stage timing without allocation: fixed log-spaced histograms
 //! (copper-rs monitoring, PX4 perf counters), quantiles read from the bins.
 
+use std::time::Instant;
+
 use serde::Serialize;
 
 /// 40 bins per decade (6 % wide) from 1 µs to 10 s.
@@ -158,6 +160,57 @@ pub enum Timing {
     Modelled { model: CostModel, scale: f64 },
 }
 
+/// Where a stretch of compute started. With a scale other than 1 it also
+/// holds the thread's CPU time, because only that stands for work a core
+/// `scale` times slower does `scale` times slower: the rest of the wall time
+/// (the thread preempted, a VM's stolen time) is added once, not `scale`
+/// times. On the target (scale 1) it is the wall clock alone.
+#[derive(Debug, Clone, Copy)]
+pub struct Mark {
+    wall: Instant,
+    cpu_ns: Option<u64>,
+}
+
+impl Mark {
+    pub fn now(timing: &Timing) -> Self {
+        let cpu_ns = match timing {
+            Timing::Measured { scale } if *scale != 1.0 => thread_cpu_ns(),
+            _ => None,
+        };
+        Self { wall: Instant::now(), cpu_ns }
+    }
+
+    /// Wall time since the mark, µs.
+    pub fn wall_us(&self) -> f64 {
+        self.wall.elapsed().as_secs_f64() * 1e6
+    }
+
+    /// The time since the mark on a core `scale` times slower, µs: CPU
+    /// time x scale plus the wall time the thread did not run.
+    pub fn scaled_us(&self, scale: f64) -> f64 {
+        let wall = self.wall_us();
+        match (self.cpu_ns, thread_cpu_ns()) {
+            (Some(c0), Some(c1)) => {
+                let cpu = (c1.saturating_sub(c0) as f64 * 1e-3).min(wall);
+                cpu * scale + (wall - cpu)
+            }
+            _ => wall * scale,
+        }
+    }
+}
+
+/// This thread's CPU time, ns (CLOCK_THREAD_CPUTIME_ID).
+#[cfg(unix)]
+fn thread_cpu_ns() -> Option<u64> {
+    let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID).ok()?;
+    Some(u64::try_from(t.tv_sec()).ok()? * 1_000_000_000 + u64::try_from(t.tv_nsec()).ok()?)
+}
+
+#[cfg(not(unix))]
+fn thread_cpu_ns() -> Option<u64> {
+    None
+}
+
 impl Timing {
     pub fn scale(&self) -> f64 {
         match self {
@@ -248,5 +301,25 @@ mod tests {
         assert!((p90 / 9000.0 - 1.0).abs() < 0.07, "{p90}");
         assert_eq!(h.summary().max, 10.0);
         assert_eq!(Histogram::default().summary().median, 0.0);
+    }
+
+    #[test]
+    fn a_scaled_mark_scales_the_threads_work_not_its_waiting() {
+        let m = Mark::now(&Timing::Measured { scale: 8.0 });
+        assert!(m.cpu_ns.is_some(), "this platform has a thread CPU clock");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        // Asleep the thread does no work: 20 ms stay about 20 ms, not 160.
+        let (scaled, wall) = (m.scaled_us(8.0), m.wall_us());
+        assert!(scaled >= 20_000.0 && scaled < 1.5 * wall + 2_000.0, "scaled {scaled} wall {wall}");
+        // Unscaled (the target), the mark is the wall clock alone.
+        let u = Mark::now(&Timing::Measured { scale: 1.0 });
+        assert!(u.cpu_ns.is_none());
+        // Work counts x scale: spin until the thread has used 2 ms of CPU.
+        let w = Mark::now(&Timing::Measured { scale: 8.0 });
+        let c0 = w.cpu_ns.unwrap_or(0);
+        while thread_cpu_ns().unwrap_or(u64::MAX) < c0 + 2_000_000 {
+            std::hint::black_box(0u64);
+        }
+        assert!(w.scaled_us(8.0) >= 16_000.0, "{}", w.scaled_us(8.0));
     }
 }
