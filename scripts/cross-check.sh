@@ -29,7 +29,7 @@ cargo test --target "$T" -p flowvel --test solve_cli
 echo "== aarch64 release binary"
 cargo build --release --target "$T" -p flowvel
 bin_arm="$CARGO_TARGET_DIR/$T/release/flowvel"
-file "$bin_arm" | tee /dev/stderr | grep -q "ARM aarch64" || { echo "not an aarch64 ELF" >&2; exit 1; }
+file "$bin_arm" | tee -a /dev/stderr | grep -q "ARM aarch64" || { echo "not an aarch64 ELF" >&2; exit 1; }
 echo "== x86 and aarch64 give the same numbers"
 unset RUSTC
 bin_x86=$(CARGO_TARGET_DIR=target cargo build --release -p flowvel --message-format=json 2>/dev/null | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' | tail -1)
