@@ -1,4 +1,5 @@
-//! Solve of 30, 100, 300 points, and the backward rejection for comparison.
+//! Solve of 30, 100, 300 points, and the backward rejection for comparison
+//! (the default 96 hypotheses, and the loop's 32 at 40 and 100 points).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use flowvel_core::rng::Rng;
@@ -35,6 +36,16 @@ fn bench(c: &mut Criterion) {
     for n in [30usize, 100, 300] {
         let p = points(n, &plane, &v, &w);
         let mut rej = Rejector::new(n, RejectConfig::default());
+        group.bench_with_input(BenchmarkId::from_parameter(n), &p, |b, p| {
+            b.iter(|| rej.solve_backward(black_box(p), &g).unwrap())
+        });
+    }
+    group.finish();
+    // The loop's setting (32 hypotheses) at the feature floor it keeps when short of time.
+    let mut group = c.benchmark_group("reject_backward_32_hypotheses");
+    for n in [40usize, 100] {
+        let p = points(n, &plane, &v, &w);
+        let mut rej = Rejector::new(n, RejectConfig { hypotheses: 32, ..RejectConfig::default() });
         group.bench_with_input(BenchmarkId::from_parameter(n), &p, |b, p| {
             b.iter(|| rej.solve_backward(black_box(p), &g).unwrap())
         });

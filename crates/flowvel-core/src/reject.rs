@@ -82,6 +82,37 @@ pub fn feature_metrics(p: &FeatureMotion, v_cam_ref: &Vector3<f64>, g: &Geometry
     }
 }
 
+/// What the misfit of one point needs that no reference velocity changes:
+/// the ray `x`, `b = x^ (xdot - w^ x)` and `n^T x / d` (see
+/// [`feature_metrics`]). The robust start scores every point against every
+/// hypothesis, so these are computed once per call, not once per pair.
+#[derive(Debug, Clone, Copy, Default)]
+struct MisfitBasis {
+    x: Vector3<f64>,
+    b: Vector3<f64>,
+    /// `n^T x / d`.
+    s: f64,
+    /// `|x|`.
+    xn: f64,
+}
+
+impl MisfitBasis {
+    #[inline]
+    fn new(p: &FeatureMotion, g: &Geometry) -> Self {
+        let x = p.ray();
+        let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) + g.omega_cam.cross(&x);
+        Self { x, b: x.cross(&c), s: g.plane.normal.dot(&x) / g.plane.distance, xn: x.norm() }
+    }
+
+    /// [`FeatureMetrics::misfit`] against `v_cam_ref`, the same operations
+    /// in the same order (bit-identical), without the angle and distance.
+    #[inline]
+    fn misfit(&self, v_cam_ref: &Vector3<f64>) -> f64 {
+        let a = self.x.cross(&(-v_cam_ref));
+        (a * self.s - self.b).norm() / self.xn
+    }
+}
+
 /// Settings of the rejection. `Default` is what the CLI and the loop use.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RejectConfig {
@@ -209,6 +240,8 @@ struct Feat {
 pub struct Rejector {
     cfg: RejectConfig,
     feats: Vec<Feat>,
+    /// Per point, what its misfit needs (indexed like `feats`).
+    bases: Vec<MisfitBasis>,
     scratch: Vec<f64>,
     order: Vec<u32>,
     samples: Vec<f64>,
@@ -254,6 +287,7 @@ impl Rejector {
         Self {
             cfg,
             feats: Vec::with_capacity(capacity),
+            bases: Vec::with_capacity(capacity),
             scratch: Vec::with_capacity(capacity),
             order: Vec::with_capacity(capacity),
             samples: Vec::with_capacity(capacity),
@@ -393,11 +427,13 @@ impl Rejector {
         check_geometry(g, &self.cfg.solve)?;
         let n = g.plane.normal.into_inner();
         self.feats.clear();
+        self.bases.clear();
         self.inliers.clear();
         self.groups.clear();
         for p in points {
             let ok = usable(p, &n, &self.cfg.solve);
             self.feats.push(Feat { usable: ok, keep: ok, ..Feat::default() });
+            self.bases.push(MisfitBasis::new(p, g));
             self.inliers.push(false);
         }
         Ok(())
@@ -453,10 +489,8 @@ impl Rejector {
             };
             let v_cam = -v_src;
             self.scratch.clear();
-            for &k in &self.order {
-                let p = &points[k as usize];
-                self.scratch.push(feature_metrics(p, &v_cam, g).misfit);
-            }
+            let bases = &self.bases;
+            self.scratch.extend(self.order.iter().map(|&k| bases[k as usize].misfit(&v_cam)));
             let len = self.scratch.len();
             let q = self.cfg.robust_quantile.clamp(0.01, 0.99);
             let k = ((len as f64 * q) as usize).min(len - 1);
@@ -594,9 +628,9 @@ impl Rejector {
         // Refine: least squares on the kept set, MAD-scaled misfit test, repeat.
         let mut sol = self.solve_kept(points, g)?;
         for _ in 0..self.cfg.refine_rounds {
-            for (p, f) in points.iter().zip(self.feats.iter_mut()) {
+            for (b, f) in self.bases.iter().zip(self.feats.iter_mut()) {
                 if f.usable {
-                    f.score = feature_metrics(p, &sol.v_cam, g).misfit;
+                    f.score = b.misfit(&sol.v_cam);
                 }
             }
             let s = self.noise_scale(floor, self.cfg.robust_quantile);
@@ -721,4 +755,36 @@ fn classify(m: &Moments, lo: f64, hi: f64, predicted_variance: f64, min_n: usize
         return PlaneClass::GaussianWithTail;
     }
     PlaneClass::Gaussian
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crate::Plane;
+    use nalgebra::Vector2;
+
+    /// The hoisted misfit must be the very number the metrics give: the
+    /// robust start's ranking, and so every fix, must not move by an ulp.
+    #[test]
+    fn the_hoisted_misfit_is_bit_identical_to_the_metrics() {
+        let mut rng = Rng::new(7);
+        for _ in 0..2000 {
+            let n = Vector3::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3), 1.0);
+            let plane = Plane::new(n, rng.range(0.3, 8.0)).expect("a valid plane");
+            let g = Geometry {
+                plane,
+                omega_cam: Vector3::new(rng.gauss(1.0), rng.gauss(1.0), rng.gauss(1.0)),
+                lever_cam: Vector3::zeros(),
+            };
+            let p = FeatureMotion {
+                x: Vector2::new(rng.range(-0.7, 0.7), rng.range(-0.5, 0.5)),
+                xdot: Vector2::new(rng.gauss(3.0), rng.gauss(3.0)),
+            };
+            let v = Vector3::new(rng.gauss(5.0), rng.gauss(5.0), rng.gauss(2.0));
+            let want = feature_metrics(&p, &v, &g).misfit;
+            let got = MisfitBasis::new(&p, &g).misfit(&v);
+            assert_eq!(want.to_bits(), got.to_bits(), "{want} vs {got}");
+        }
+    }
 }
