@@ -407,15 +407,34 @@ impl<C: Clock, T: Transport, I: I2c> std::fmt::Debug for Runtime<C, T, I> {
     }
 }
 
-/// FNV-1a over every 4th pixel of every 4th row (1/16 of the image).
+/// An FNV-1a-style hash of every 4th row (a quarter of the image), read as
+/// 64-bit words in four independent lanes: each step is a bijection of its
+/// lane, so one changed byte always changes the result. One serial chain
+/// per byte (the first version, every 4th pixel) cost 36 µs per 640x480
+/// frame in `dash200` here, 6 % of a 200 fps frame at --cpu-scale 8; this
+/// reads four times the pixels in 14 µs, most of it the frame's first
+/// reads from memory.
 fn frame_checksum(v: &GrayView<'_>) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    const PRIME: u64 = 0x0100_0000_01b3;
+    let mut h = [0xcbf2_9ce4_8422_2325_u64; 4];
+    for (k, lane) in h.iter_mut().enumerate() {
+        *lane ^= k as u64;
+    }
     for y in (0..v.height()).step_by(4) {
-        for &p in v.row(y).iter().step_by(4) {
-            h = (h ^ u64::from(p)).wrapping_mul(0x0100_0000_01b3);
+        let row = v.row(y);
+        let mut blocks = row.chunks_exact(32);
+        for b in &mut blocks {
+            for (lane, w) in h.iter_mut().zip(b.chunks_exact(8)) {
+                let mut word = [0u8; 8];
+                word.copy_from_slice(w);
+                *lane = (*lane ^ u64::from_le_bytes(word)).wrapping_mul(PRIME);
+            }
+        }
+        for &p in blocks.remainder() {
+            h[0] = (h[0] ^ u64::from(p)).wrapping_mul(PRIME);
         }
     }
-    h
+    h.iter().fold(0xcbf2_9ce4_8422_2325, |acc, &l| (acc ^ l).wrapping_mul(PRIME))
 }
 
 /// The group delay of the 2nd-order Butterworth low-pass at `fc` Hz that
@@ -1053,5 +1072,28 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         self.publisher.send_ext_nav(&mut self.link);
         self.last_estimate = Some(e);
         FrameOutcome::Fix { fix, estimate: e }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The frozen-frame test must see any change in the rows it reads: one
+    /// byte anywhere in a sampled row (also in a row's tail that is no whole
+    /// block), and the same bytes give the same sum.
+    #[test]
+    fn the_checksum_sees_one_changed_byte_in_any_sampled_row() {
+        let (w, h) = (651, 37);
+        let base: Vec<u8> = (0..w * h).map(|i| (i * 7 % 251) as u8).collect();
+        let sum = |d: &[u8]| GrayView::new(d, w, h, w).map(|v| frame_checksum(&v)).unwrap_or(0);
+        assert_eq!(sum(&base), sum(&base.clone()));
+        for y in (0..h).step_by(4) {
+            for x in [0, 1, 31, 32, 300, 639, 640, 650] {
+                let mut d = base.clone();
+                d[y * w + x] ^= 1;
+                assert_ne!(sum(&d), sum(&base), "row {y} column {x}");
+            }
+        }
     }
 }
