@@ -1,6 +1,7 @@
 //! Per-stage timing without allocation: fixed log-spaced histograms
 //! (copper-rs monitoring, PX4 perf counters), quantiles read from the bins.
 
+use std::cell::Cell;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -165,19 +166,27 @@ pub enum Timing {
 /// `scale` times slower does `scale` times slower: the rest of the wall time
 /// (the thread preempted, a VM's stolen time) is added once, not `scale`
 /// times. On the target (scale 1) it is the wall clock alone.
+///
+/// Reading the thread's CPU clock is a system call (about 1 µs on this
+/// project's x86 VM, against 30 ns for the wall clock); the loop reads it a
+/// dozen times a frame. Those reads are the instrument, not the loop's work,
+/// and the target never makes them, so they count once, not `scale` times.
 #[derive(Debug, Clone, Copy)]
 pub struct Mark {
     wall: Instant,
     cpu_ns: Option<u64>,
+    /// This thread's CPU-clock reads before this mark's own.
+    reads: u64,
 }
 
 impl Mark {
     pub fn now(timing: &Timing) -> Self {
+        let reads = CPU_READS.with(Cell::get);
         let cpu_ns = match timing {
             Timing::Measured { scale } if *scale != 1.0 => thread_cpu_ns(),
             _ => None,
         };
-        Self { wall: Instant::now(), cpu_ns }
+        Self { wall: Instant::now(), cpu_ns, reads }
     }
 
     /// Wall time since the mark, µs.
@@ -186,22 +195,57 @@ impl Mark {
     }
 
     /// The time since the mark on a core `scale` times slower, µs: CPU
-    /// time x scale plus the wall time the thread did not run.
+    /// time x scale plus the wall time the thread did not run. The CPU-clock
+    /// reads since the mark (half of its own, those in between, half of
+    /// this one's) are taken out of the CPU time and left in once.
     pub fn scaled_us(&self, scale: f64) -> f64 {
         let wall = self.wall_us();
         match (self.cpu_ns, thread_cpu_ns()) {
             (Some(c0), Some(c1)) => {
+                let reads = CPU_READS.with(Cell::get).saturating_sub(self.reads + 1);
                 let cpu = (c1.saturating_sub(c0) as f64 * 1e-3).min(wall);
-                cpu * scale + (wall - cpu)
+                let work = (cpu - reads as f64 * cpu_read_us()).max(0.0);
+                work * scale + (wall - work)
             }
             _ => wall * scale,
         }
     }
 }
 
-/// This thread's CPU time, ns (CLOCK_THREAD_CPUTIME_ID).
+thread_local! {
+    /// CPU-clock reads made by this thread (see [`Mark`]).
+    static CPU_READS: Cell<u64> = const { Cell::new(0) };
+    /// What one read costs this thread, µs, measured at its first use.
+    static CPU_READ_US: Cell<Option<f64>> = const { Cell::new(None) };
+}
+
+/// The CPU time one read of the thread's CPU clock takes, µs: the smallest
+/// of 32 back-to-back differences (a difference is one read's cost; the
+/// smallest is one the thread was not interrupted in).
+fn cpu_read_us() -> f64 {
+    CPU_READ_US.with(|c| {
+        if let Some(v) = c.get() {
+            return v;
+        }
+        let mut prev = thread_cpu_ns();
+        let mut best = u64::MAX;
+        for _ in 0..32 {
+            let now = thread_cpu_ns();
+            if let (Some(a), Some(b)) = (prev, now) {
+                best = best.min(b.saturating_sub(a));
+            }
+            prev = now;
+        }
+        let v = if best == u64::MAX { 0.0 } else { best as f64 * 1e-3 };
+        c.set(Some(v));
+        v
+    })
+}
+
+/// This thread's CPU time, ns (CLOCK_THREAD_CPUTIME_ID); counts the read.
 #[cfg(unix)]
 fn thread_cpu_ns() -> Option<u64> {
+    CPU_READS.with(|c| c.set(c.get() + 1));
     let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID).ok()?;
     Some(u64::try_from(t.tv_sec()).ok()? * 1_000_000_000 + u64::try_from(t.tv_nsec()).ok()?)
 }
@@ -317,9 +361,27 @@ mod tests {
         // Work counts x scale: spin until the thread has used 2 ms of CPU.
         let w = Mark::now(&Timing::Measured { scale: 8.0 });
         let c0 = w.cpu_ns.unwrap_or(0);
+        // Work, not clock reads (those count once): check the clock rarely.
+        let mut x = 1u64;
         while thread_cpu_ns().unwrap_or(u64::MAX) < c0 + 2_000_000 {
-            std::hint::black_box(0u64);
+            for _ in 0..200_000 {
+                x = std::hint::black_box(x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1));
+            }
         }
-        assert!(w.scaled_us(8.0) >= 16_000.0, "{}", w.scaled_us(8.0));
+        // 2 ms x 8, less the few reads in between (a few µs x 8).
+        assert!(w.scaled_us(8.0) >= 15_000.0, "{}", w.scaled_us(8.0));
+    }
+
+    #[test]
+    fn the_clocks_own_reads_count_once() {
+        let m = Mark::now(&Timing::Measured { scale: 8.0 });
+        // Nothing but reads of the CPU clock: the instrument, not work.
+        for _ in 0..2000 {
+            std::hint::black_box(thread_cpu_ns());
+        }
+        let (scaled, wall) = (m.scaled_us(8.0), m.wall_us());
+        assert!(cpu_read_us() > 0.0, "a read costs something");
+        // Counted x8 they would be about 8 x wall; once, about wall.
+        assert!(scaled < 2.0 * wall + 100.0, "scaled {scaled} wall {wall}");
     }
 }
