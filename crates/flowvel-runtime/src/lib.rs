@@ -138,6 +138,15 @@ impl Default for LoadBudget {
 /// Only the first detection uses it; later ones use their measured cost.
 const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
+/// The entering strips of a top-up are cut to what fits before this share
+/// of the frame interval ([`FeatureSet::set_strip_cap`]): the strips of the
+/// frames since the last top-up add up, and a starving loop cannot defer
+/// one, so uncut a top-up after a few deferred ones, or a forced one, ran
+/// the frame over (`dash200` at --cpu-scale 8: 1.3-3.9 ms of detection
+/// after 2.5-3.8 ms of the rest, against 5 ms). The rest of the frame
+/// (publishing, the next inputs) needs the last 15 %.
+const STRIPS_UNTIL: f64 = 0.85;
+
 /// The camera's timing: which instant each image row stands for (SPEC
 /// section 12: the IMX219 is a rolling-shutter sensor; each row is exposed
 /// `line time` after the one above it).
@@ -814,6 +823,8 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         if want && (in_budget || starving) {
             let cells = self.full_pass_cells(start, pyr_us_per_px);
             self.fs.set_full_pass_cells(cells);
+            let strips = self.detect_px_until(STRIPS_UNTIL, start, pyr_us_per_px).map_or(usize::MAX, |px| px as usize);
+            self.fs.set_strip_cap(strips);
             if let Ok(k) = self.fs.top_up(target) {
                 self.counters.features_added += k as u64;
             }
@@ -856,22 +867,27 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 
     /// How many short cells a full detection pass may score this frame: as
     /// many as fit in what is left of `load.high` of the frame interval, at
-    /// least one, at the measured cost per scored pixel (before the first
-    /// detection: the pyramid's cost per pixel this frame times
-    /// `DETECT_PER_PYRAMID_PX`). Unlimited when compute takes no time on
-    /// the loop's clock (deterministic runs stay as they were).
+    /// least one. Unlimited when compute takes no time on the loop's clock
+    /// (deterministic runs stay as they were).
     fn full_pass_cells(&self, start: Mark, pyr_us_per_px: f64) -> usize {
+        match self.detect_px_until(self.cfg.load.high, start, pyr_us_per_px) {
+            Some(px) => (px / self.fs.cell_px().max(1) as f64).floor().max(1.0) as usize,
+            None => usize::MAX,
+        }
+    }
+
+    /// The pixels detection can score before `share` of the frame interval
+    /// is used, at the measured cost per scored pixel (before the first
+    /// detection: the pyramid's cost per pixel this frame times
+    /// `DETECT_PER_PYRAMID_PX`); `None` when compute takes no time on the
+    /// loop's clock or the cost is not known.
+    fn detect_px_until(&self, share: f64, start: Mark, pyr_us_per_px: f64) -> Option<f64> {
         if matches!(self.cfg.timing, Timing::Free) {
-            return usize::MAX;
+            return None;
         }
-        let left = self.cfg.frame_interval_us as f64 * self.cfg.load.high - self.on_clock(start) as f64;
+        let left = self.cfg.frame_interval_us as f64 * share - self.on_clock(start) as f64;
         let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
-        let cell = per_px * self.fs.cell_px() as f64;
-        if cell > 0.0 && cell.is_finite() {
-            (left / cell).floor().max(1.0) as usize
-        } else {
-            usize::MAX
-        }
+        (per_px > 0.0 && per_px.is_finite()).then(|| left.max(0.0) / per_px)
     }
 
     /// Moves the feature target after a frame that took `used_us` on the

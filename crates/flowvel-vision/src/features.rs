@@ -101,6 +101,8 @@ pub struct TopUpReport {
     /// Whether short cells were left for the next call (a full pass capped
     /// by [`FeatureSet::set_full_pass_cells`]).
     pub partial: bool,
+    /// Whether the entering strips were cut to [`FeatureSet::set_strip_cap`].
+    pub strips_capped: bool,
 }
 
 /// Strips are this much wider than the estimated entry, pixels: for the
@@ -119,6 +121,9 @@ pub struct FeatureSet {
     /// the others back).
     full_cells: usize,
     full_from: usize,
+    /// Pixels the entering strips of one incremental top-up score at most
+    /// ([`FeatureSet::set_strip_cap`]).
+    strip_cap: usize,
     width: usize,
     height: usize,
     prev: Pyramid,
@@ -196,6 +201,7 @@ impl FeatureSet {
             target: n,
             full_cells: usize::MAX,
             full_from: 0,
+            strip_cap: usize::MAX,
             width,
             height,
             prev: Pyramid::new(width, height, params.lk.max_level)?,
@@ -631,6 +637,18 @@ impl FeatureSet {
         self.full_cells = k.max(1);
     }
 
+    /// Caps the pixels the entering strips of the next incremental top-ups
+    /// score (`usize::MAX`, the default: no cap). The strips of the frames
+    /// since the last top-up add up, so a top-up deferred for time costs
+    /// more when it runs, and one a starving loop cannot defer may not fit
+    /// the frame. Cut, each strip keeps the rows at its edge, which entered
+    /// last and stay in view longest, at least its border band plus a few
+    /// rows; the corners of the cut rows are passed over (found again only
+    /// by a hole or a full pass).
+    pub fn set_strip_cap(&mut self, px: usize) {
+        self.strip_cap = px;
+    }
+
     /// Pixels of one grid cell (the unit of [`FeatureSet::set_full_pass_cells`]).
     pub fn cell_px(&self) -> usize {
         (self.width / self.params.grid_cols) * (self.height / self.params.grid_rows)
@@ -666,10 +684,18 @@ impl FeatureSet {
                 0
             }
         };
-        let top = strip(self.enter[2], h);
-        let bottom = strip(self.enter[3], h - top);
-        let left = strip(self.enter[0], w);
-        let right = strip(self.enter[1], w - left);
+        let mut top = strip(self.enter[2], h);
+        let mut bottom = strip(self.enter[3], h - top);
+        let mut left = strip(self.enter[0], w);
+        let mut right = strip(self.enter[1], w - left);
+        let area = (top + bottom) * w + (left + right) * (h - top - bottom);
+        if area > self.strip_cap {
+            let keep = self.strip_cap as f64 / area as f64;
+            // Never thinner than the band the detector cannot report from, plus 4 rows.
+            let cut = |d: usize| d.min(((d as f64 * keep) as usize).max(bd + STRIP_MARGIN + 4));
+            (top, bottom, left, right) = (cut(top), cut(bottom), cut(left), cut(right));
+            self.report.strips_capped = true;
+        }
         let inner = Rect { x0: left, y0: top, x1: w - right, y1: h - bottom };
         for r in [
             Rect { x0: 0, y0: 0, x1: w, y1: top },

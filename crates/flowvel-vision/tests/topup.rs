@@ -206,6 +206,45 @@ fn strips_add_up_over_frames_without_a_top_up() {
     run(3);
 }
 
+/// A cap on the strips: a top-up after four frames without one scores no
+/// more than the cap (plus the detector's margins), keeps each strip's
+/// rows at the image edge, is still the reference on what it scored, and
+/// says it was cut; without the cap the same top-up scores the whole sum.
+#[test]
+fn capped_strips_keep_their_edge_rows_and_stay_the_reference() {
+    let p = params(0.0);
+    let mut scored = [0usize; 2];
+    for (i, cap) in [usize::MAX, 6000].into_iter().enumerate() {
+        let mut fs = FeatureSet::new(W, H, p).unwrap();
+        fs.load_frame(&frame(0, None).view()).unwrap();
+        fs.top_up(60).unwrap();
+        fs.advance();
+        for k in 1..=4 {
+            track(&mut fs, k, &frame(k, None));
+            if k < 4 {
+                fs.advance();
+            }
+        }
+        fs.set_strip_cap(cap);
+        let before: Vec<[f32; 2]> = fs.features().iter().map(|f| f.pos).collect();
+        fs.top_up(60).unwrap();
+        let r = fs.last_top_up();
+        let regions = fs.last_regions().to_vec();
+        let strips: Vec<Rect> = regions.iter().copied().filter(|q| q.x1 == W || q.y1 == H).collect();
+        let area: usize = strips.iter().map(|q| q.area()).sum();
+        assert_eq!(r.strips_capped, cap != usize::MAX, "{r:?}");
+        if cap != usize::MAX {
+            assert!(area <= cap, "strips {area} px over the cap {cap}: {strips:?}");
+            // Every strip still reaches its edge and is more than the border band.
+            assert!(strips.iter().all(|q| q.x1 - q.x0 > p.detect.border || q.y1 - q.y0 > p.detect.border));
+        }
+        let new: Vec<[f32; 2]> = fs.features()[before.len()..].iter().map(|f| f.pos).collect();
+        assert_eq!(new, reference_top_up(&fs, &before, &regions));
+        scored[i] = r.scored_px;
+    }
+    assert!(scored[1] < scored[0], "capped {} px, uncapped {} px", scored[1], scored[0]);
+}
+
 #[test]
 fn lost_features_leave_holes_that_are_scored() {
     // LK wanders off a black patch to where it half matches: a tight
