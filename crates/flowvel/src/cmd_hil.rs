@@ -331,6 +331,7 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
     });
     save_figure(&fig("features"), &format!("{}: features", s.scenario), &[feats], 1)?;
     write_json(&dir.join("summary.json"), s)?;
+    write_frames_csv(&dir.join("frames.csv"), &log.frames)?;
 
     let mut html = String::new();
     html.push_str("<!doctype html><html><head><meta charset=\"utf-8\"><title>flowvel HIL: ");
@@ -407,6 +408,25 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
     html.push_str("</body></html>\n");
     std::fs::write(dir.join("index.html"), html)
         .with_context(|| format!("writing {}", dir.join("index.html").display()))
+}
+
+/// One line per processed frame (time, feature counts, outcome, each
+/// stage's time in µs): what the timing plot shows, for a spreadsheet or a
+/// script that looks for the frames that overran.
+fn write_frames_csv(p: &Path, frames: &[flowvel_hil::sim::FrameRecord]) -> Result<()> {
+    let mut out = String::from("t_s,features,tracked,target,outcome");
+    for st in Stage::ALL {
+        out.push_str(&format!(",{}_us", st.name()));
+    }
+    out.push('\n');
+    for f in frames {
+        out.push_str(&format!("{:.6},{},{},{},{}", f.t_s, f.features, f.tracked, f.target, f.outcome));
+        for us in f.stage_us {
+            out.push_str(&format!(",{us}"));
+        }
+        out.push('\n');
+    }
+    std::fs::write(p, out).with_context(|| format!("writing {}", p.display()))
 }
 
 /// The frame as an embedded PNG under its tracks, one SVG (no font needed).
