@@ -41,6 +41,9 @@ fn bench(c: &mut Criterion) {
     let mut pa = Pyramid::new(w, h, 3).unwrap();
     let mut pb = Pyramid::new(w, h, 3).unwrap();
     c.bench_function("pyramid_640x480_4_levels", |bn| bn.iter(|| pa.build(black_box(&a.view())).unwrap()));
+    // What the loop builds per frame while the prediction is fresh: the images of levels 0-1.
+    c.bench_function("pyramid_640x480_images_0_1", |bn| bn.iter(|| pa.build_images(black_box(&a.view()), 1).unwrap()));
+    c.bench_function("pyramid_640x480_images_0", |bn| bn.iter(|| pa.build_images(black_box(&a.view()), 0).unwrap()));
     pa.build(&a.view()).unwrap();
     pb.build(&b.view()).unwrap();
 
