@@ -65,51 +65,63 @@ pub struct FeatureMetrics {
 /// reference camera velocity in C, true sign.
 #[inline]
 pub fn feature_metrics(p: &FeatureMotion, v_cam_ref: &Vector3<f64>, g: &Geometry) -> FeatureMetrics {
-    let n = g.plane.normal.into_inner();
-    let x = p.ray();
-    let xn = x.norm();
-    let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) + g.omega_cam.cross(&x);
-    let a = x.cross(&(-v_cam_ref));
-    let b = x.cross(&c);
-    let nx = n.dot(&x);
-    let (na, nb) = (a.norm(), b.norm());
-    FeatureMetrics {
-        // atan2 keeps precision near 0 where acos(cos) cannot.
-        angle: a.cross(&b).norm().atan2(a.dot(&b)),
-        distance: if nb > 0.0 { na / nb * nx } else { f64::INFINITY },
-        misfit: (a * (nx / g.plane.distance) - b).norm() / xn,
-        flow: nb / xn,
-    }
+    PointTerms::new(p, g).metrics(v_cam_ref)
 }
 
-/// What the misfit of one point needs that no reference velocity changes:
-/// the ray `x`, `b = x^ (xdot - w^ x)` and `n^T x / d` (see
-/// [`feature_metrics`]). The robust start scores every point against every
-/// hypothesis, so these are computed once per call, not once per pair.
+/// The terms of one point's metrics that no reference velocity changes:
+/// the ray `x`, `b = x^ (xdot - w^ x)`, `n^T x` and `n^T x / d`. The
+/// robust start scores every point against every hypothesis, so the
+/// rejection computes them once per call, not once per pair.
 #[derive(Debug, Clone, Copy, Default)]
-struct MisfitBasis {
+struct PointTerms {
     x: Vector3<f64>,
     b: Vector3<f64>,
+    /// `n^T x`.
+    nx: f64,
     /// `n^T x / d`.
     s: f64,
     /// `|x|`.
     xn: f64,
 }
 
-impl MisfitBasis {
+impl PointTerms {
     #[inline]
     fn new(p: &FeatureMotion, g: &Geometry) -> Self {
         let x = p.ray();
         let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) + g.omega_cam.cross(&x);
-        Self { x, b: x.cross(&c), s: g.plane.normal.dot(&x) / g.plane.distance, xn: x.norm() }
+        let nx = g.plane.normal.dot(&x);
+        Self { x, b: x.cross(&c), nx, s: nx / g.plane.distance, xn: x.norm() }
     }
 
-    /// [`FeatureMetrics::misfit`] against `v_cam_ref`, the same operations
-    /// in the same order (bit-identical), without the angle and distance.
+    /// `a = x^ (-v)` against the reference velocity.
+    #[inline]
+    fn a(&self, v_cam_ref: &Vector3<f64>) -> Vector3<f64> {
+        self.x.cross(&(-v_cam_ref))
+    }
+
+    /// [`FeatureMetrics::misfit`] alone: all the robust start and the
+    /// refinement read.
     #[inline]
     fn misfit(&self, v_cam_ref: &Vector3<f64>) -> f64 {
-        let a = self.x.cross(&(-v_cam_ref));
+        self.misfit_of(&self.a(v_cam_ref))
+    }
+
+    #[inline]
+    fn misfit_of(&self, a: &Vector3<f64>) -> f64 {
         (a * self.s - self.b).norm() / self.xn
+    }
+
+    fn metrics(&self, v_cam_ref: &Vector3<f64>) -> FeatureMetrics {
+        let a = self.a(v_cam_ref);
+        let b = &self.b;
+        let (na, nb) = (a.norm(), b.norm());
+        FeatureMetrics {
+            // atan2 keeps precision near 0 where acos(cos) cannot.
+            angle: a.cross(b).norm().atan2(a.dot(b)),
+            distance: if nb > 0.0 { na / nb * self.nx } else { f64::INFINITY },
+            misfit: self.misfit_of(&a),
+            flow: nb / self.xn,
+        }
     }
 }
 
@@ -240,8 +252,8 @@ struct Feat {
 pub struct Rejector {
     cfg: RejectConfig,
     feats: Vec<Feat>,
-    /// Per point, what its misfit needs (indexed like `feats`).
-    bases: Vec<MisfitBasis>,
+    /// Per point, the terms of its metrics (indexed like `feats`).
+    bases: Vec<PointTerms>,
     scratch: Vec<f64>,
     order: Vec<u32>,
     samples: Vec<f64>,
@@ -433,7 +445,7 @@ impl Rejector {
         for p in points {
             let ok = usable(p, &n, &self.cfg.solve);
             self.feats.push(Feat { usable: ok, keep: ok, ..Feat::default() });
-            self.bases.push(MisfitBasis::new(p, g));
+            self.bases.push(PointTerms::new(p, g));
             self.inliers.push(false);
         }
         Ok(())
@@ -594,11 +606,11 @@ impl Rejector {
         // Per-feature metrics under the reference velocity; typical |b| for the noise floor.
         let mut b_sum = 0.0;
         let mut b_cnt = 0usize;
-        for (p, f) in points.iter().zip(self.feats.iter_mut()) {
+        for (t, f) in self.bases.iter().zip(self.feats.iter_mut()) {
             if !f.usable {
                 continue;
             }
-            let m = feature_metrics(p, &v_ref, g);
+            let m = t.metrics(&v_ref);
             f.score = m.misfit;
             f.distance = m.distance;
             f.angle = m.angle;
@@ -782,9 +794,13 @@ mod tests {
                 xdot: Vector2::new(rng.gauss(3.0), rng.gauss(3.0)),
             };
             let v = Vector3::new(rng.gauss(5.0), rng.gauss(5.0), rng.gauss(2.0));
-            let want = feature_metrics(&p, &v, &g).misfit;
-            let got = MisfitBasis::new(&p, &g).misfit(&v);
+            // [3.44] scaled, written out as it was before the terms were hoisted.
+            let x = p.ray();
+            let c = Vector3::new(p.xdot.x, p.xdot.y, 0.0) + g.omega_cam.cross(&x);
+            let want = (x.cross(&(-v)) * (g.plane.normal.dot(&x) / g.plane.distance) - x.cross(&c)).norm() / x.norm();
+            let got = PointTerms::new(&p, &g).misfit(&v);
             assert_eq!(want.to_bits(), got.to_bits(), "{want} vs {got}");
+            assert_eq!(feature_metrics(&p, &v, &g).misfit.to_bits(), got.to_bits());
         }
     }
 }

@@ -425,10 +425,8 @@ impl<C: Clock, T: Transport, I: I2c> std::fmt::Debug for Runtime<C, T, I> {
 /// reads from memory.
 fn frame_checksum(v: &GrayView<'_>) -> u64 {
     const PRIME: u64 = 0x0100_0000_01b3;
-    let mut h = [0xcbf2_9ce4_8422_2325_u64; 4];
-    for (k, lane) in h.iter_mut().enumerate() {
-        *lane ^= k as u64;
-    }
+    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = [OFFSET, OFFSET ^ 1, OFFSET ^ 2, OFFSET ^ 3];
     for y in (0..v.height()).step_by(4) {
         let row = v.row(y);
         let mut blocks = row.chunks_exact(32);
@@ -443,7 +441,7 @@ fn frame_checksum(v: &GrayView<'_>) -> u64 {
             h[0] = (h[0] ^ u64::from(p)).wrapping_mul(PRIME);
         }
     }
-    h.iter().fold(0xcbf2_9ce4_8422_2325, |acc, &l| (acc ^ l).wrapping_mul(PRIME))
+    h.iter().fold(OFFSET, |acc, &l| (acc ^ l).wrapping_mul(PRIME))
 }
 
 /// The group delay of the 2nd-order Butterworth low-pass at `fc` Hz that

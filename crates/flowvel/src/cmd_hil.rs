@@ -414,15 +414,16 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
 /// stage's time in µs): what the timing plot shows, for a spreadsheet or a
 /// script that looks for the frames that overran.
 fn write_frames_csv(p: &Path, frames: &[flowvel_hil::sim::FrameRecord]) -> Result<()> {
+    use std::fmt::Write as _;
     let mut out = String::from("t_s,features,tracked,target,outcome");
     for st in Stage::ALL {
-        out.push_str(&format!(",{}_us", st.name()));
+        let _ = write!(out, ",{}_us", st.name());
     }
     out.push('\n');
     for f in frames {
-        out.push_str(&format!("{:.6},{},{},{},{}", f.t_s, f.features, f.tracked, f.target, f.outcome));
+        let _ = write!(out, "{:.6},{},{},{},{}", f.t_s, f.features, f.tracked, f.target, f.outcome);
         for us in f.stage_us {
-            out.push_str(&format!(",{us}"));
+            let _ = write!(out, ",{us}");
         }
         out.push('\n');
     }
