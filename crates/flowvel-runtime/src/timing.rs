@@ -204,12 +204,18 @@ impl Mark {
             (Some(c0), Some(c1)) => {
                 let reads = CPU_READS.with(Cell::get).saturating_sub(self.reads + 1);
                 let cpu = (c1.saturating_sub(c0) as f64 * 1e-3).min(wall);
-                let work = (cpu - reads as f64 * cpu_read_us()).max(0.0);
-                work * scale + (wall - work)
+                scale_work(wall, cpu, reads as f64 * cpu_read_us(), scale)
             }
             _ => wall * scale,
         }
     }
+}
+
+/// Wall time `wall` of which `cpu` was the thread's CPU time and `reads_us`
+/// of that the clock's own reads, on a core `scale` times slower, µs.
+fn scale_work(wall: f64, cpu: f64, reads_us: f64, scale: f64) -> f64 {
+    let work = (cpu - reads_us).max(0.0);
+    work * scale + (wall - work)
 }
 
 thread_local! {
@@ -372,16 +378,21 @@ mod tests {
         assert!(w.scaled_us(8.0) >= 15_000.0, "{}", w.scaled_us(8.0));
     }
 
+    /// Without timing anything (a timed check is flaky on a shared machine):
+    /// every read is counted, and the reads' time counts once, the rest x scale.
     #[test]
     fn the_clocks_own_reads_count_once() {
-        let m = Mark::now(&Timing::Measured { scale: 8.0 });
-        // Nothing but reads of the CPU clock: the instrument, not work.
+        let before = CPU_READS.with(Cell::get);
         for _ in 0..2000 {
             std::hint::black_box(thread_cpu_ns());
         }
-        let (scaled, wall) = (m.scaled_us(8.0), m.wall_us());
+        assert_eq!(CPU_READS.with(Cell::get) - before, 2000);
         assert!(cpu_read_us() > 0.0, "a read costs something");
-        // Counted x8 they would be about 8 x wall; once, about wall.
-        assert!(scaled < 2.0 * wall + 100.0, "scaled {scaled} wall {wall}");
+        // 2.4 ms of wall, all of it CPU, 2 ms of it reads: 0.4 x 8 + 2.0.
+        assert!((scale_work(2400.0, 2400.0, 2000.0, 8.0) - 5200.0).abs() < 1e-9);
+        // Nothing but reads: the wall time once.
+        assert!((scale_work(2400.0, 2400.0, 2400.0, 8.0) - 2400.0).abs() < 1e-9);
+        // A read estimate above the CPU time never makes the work negative.
+        assert!((scale_work(2400.0, 2000.0, 3000.0, 8.0) - 2400.0).abs() < 1e-9);
     }
 }
