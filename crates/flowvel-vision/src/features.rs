@@ -464,13 +464,17 @@ impl FeatureSet {
     fn retrack_far(&mut self, first: usize, full: usize) -> Result<(), VisionError> {
         let radius = self.params.fallback_radius * (1u32 << first.min(16)) as f32;
         self.retry.clear();
-        let (w1, h1) = ((self.width - 1) as f32 + radius, (self.height - 1) as f32 + radius);
+        // A point predicted out of view, or within half a window of its
+        // edge, is not searched again: its window reaches past the image,
+        // where the border fill and not the scene decides the match, and a
+        // search through every level ends where the first one did or
+        // outside (dash200: 88 % of the retries, each one a 4-level search
+        // of up to 30 iterations a level, at speed 1-2 a frame).
+        let half = (self.params.lk.window / 2) as f32;
+        let (w1, h1) = ((self.width - 1) as f32 - half, (self.height - 1) as f32 - half);
         for i in 0..self.pts.len() {
             let (q, g) = (self.guess[i], self.guess0[i]);
-            // A point predicted out of view is lost either way (a search
-            // near it ends outside the image): at speed that is several
-            // points a frame, each a search through every level.
-            if !(g[0] >= -radius && g[1] >= -radius && g[0] <= w1 && g[1] <= h1) {
+            if !(g[0] >= half && g[1] >= half && g[0] <= w1 && g[1] <= h1) {
                 continue;
             }
             let d2 = (q[0] - g[0]).powi(2) + (q[1] - g[1]).powi(2);

@@ -72,7 +72,18 @@ fn wrong_prediction_falls_back_to_all_levels() {
     let (fast, retried) = run(&a, &b, [0.0, 0.0], Some(1));
     let (full, _) = run(&a, &b, [0.0, 0.0], None);
     let n = fast.len();
-    assert!(retried >= n * 8 / 10, "only {retried} of {n} retried with a 13 px prediction error");
+    // Points predicted within half a window of the edge are not searched
+    // again (their window reaches past the image); all the others are.
+    let half = (FeatureSetParams::default().lk.window / 2) as f32;
+    let inner = fast
+        .iter()
+        .filter(|t| {
+            let (w, h) = ((a.width - 1) as f32 - half, (a.height - 1) as f32 - half);
+            t.prev[0] >= half && t.prev[1] >= half && t.prev[0] <= w && t.prev[1] <= h
+        })
+        .count();
+    assert!(retried >= inner * 9 / 10, "only {retried} of {inner} retried with a 13 px prediction error");
+    assert!(inner * 3 >= n * 2, "only {inner} of {n} features away from the edge");
     // Points the full search finds but the fast one does not: false matches
     // accepted near the wrong prediction.
     let lost = fast
