@@ -95,6 +95,12 @@ pub struct FrameRecord {
     pub t_s: f64,
     pub features: usize,
     pub tracked: usize,
+    /// Tracks searched again through every level (the prediction missed).
+    pub retracked: usize,
+    /// Pixels the frame's top-up scored (0: no top-up this frame).
+    pub detect_px: usize,
+    /// The top-up's entering strips were cut to what fit the frame.
+    pub strips_capped: bool,
     /// The loop's feature target after the frame (lowered when short of time).
     pub target: usize,
     pub fix: bool,
@@ -613,6 +619,8 @@ pub struct Scorer {
     pub notes: Vec<String>,
     /// Truth minus IMU integral at the first IMU sample: the IMU-only baseline's start.
     v0: Option<Vector3<f64>>,
+    /// The loop's top-up count after the last frame: a frame that changed it topped up.
+    detect_runs: u64,
 }
 
 impl Scorer {
@@ -636,10 +644,16 @@ impl Scorer {
         let fs = rt.features();
         let tracked = fs.tracks().iter().filter(|t| t.status.is_tracked()).count();
         let fix = matches!(o, FrameOutcome::Fix { .. });
+        let topped_up = rt.counters.detect_runs != self.detect_runs;
+        self.detect_runs = rt.counters.detect_runs;
+        let top_up = fs.last_top_up();
         self.frames.push(FrameRecord {
             t_s: now as f64 * 1e-6,
             features: fs.features().len(),
             tracked,
+            retracked: fs.last_retracked(),
+            detect_px: if topped_up { top_up.scored_px } else { 0 },
+            strips_capped: topped_up && top_up.strips_capped,
             target: rt.feature_target(),
             fix,
             outcome: match o {

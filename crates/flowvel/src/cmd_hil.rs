@@ -415,13 +415,24 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
 /// script that looks for the frames that overran.
 fn write_frames_csv(p: &Path, frames: &[flowvel_hil::sim::FrameRecord]) -> Result<()> {
     use std::fmt::Write as _;
-    let mut out = String::from("t_s,features,tracked,target,outcome");
+    let mut out = String::from("t_s,features,tracked,retracked,detect_px,strips_capped,target,outcome");
     for st in Stage::ALL {
         let _ = write!(out, ",{}_us", st.name());
     }
     out.push('\n');
     for f in frames {
-        let _ = write!(out, "{:.6},{},{},{},{}", f.t_s, f.features, f.tracked, f.target, f.outcome);
+        let _ = write!(
+            out,
+            "{:.6},{},{},{},{},{},{},{}",
+            f.t_s,
+            f.features,
+            f.tracked,
+            f.retracked,
+            f.detect_px,
+            u8::from(f.strips_capped),
+            f.target,
+            f.outcome
+        );
         for us in f.stage_us {
             let _ = write!(out, ",{us}");
         }
