@@ -100,10 +100,15 @@ pub fn report_and_write(
     let cal =
         calibrate(obs, configured, &CalConfig::default()).with_context(|| format!("calibrating from {source}"))?;
     let e = &cal.excitation;
-    println!("mount calibration from {source}: {} frames over {:.1} s", e.frames, e.duration_s);
-    println!(
+    outln!("mount calibration from {source}: {} frames over {:.1} s", e.frames, e.duration_s);
+    outln!(
         "  excitation       body rate RMS roll {:.1}  pitch {:.1}  yaw {:.1} deg/s; swept {:.0} {:.0} {:.0} deg",
-        e.rate_rms_deg_s[0], e.rate_rms_deg_s[1], e.rate_rms_deg_s[2], e.swept_deg[0], e.swept_deg[1], e.swept_deg[2]
+        e.rate_rms_deg_s[0],
+        e.rate_rms_deg_s[1],
+        e.rate_rms_deg_s[2],
+        e.swept_deg[0],
+        e.swept_deg[1],
+        e.swept_deg[2]
     );
     let fields = |m: &CameraMount| MountCfg::from_mount(m).turned(-f64::from(rotation));
     let cfg0 = fields(configured);
@@ -114,7 +119,7 @@ pub fn report_and_write(
     for k in 0..3 {
         let axis = ["x", "y", "z"][k];
         let seen = if cal.lever_observed[k] { "" } else { "  (not observable: configured value kept)" };
-        println!(
+        outln!(
             "  T1 {axis}             {:+7.1} +- {:.1} mm   configured {:+7.1}  change {:+6.1} mm{seen}",
             cal.lever_m[k] * 1e3,
             cal.lever_sigma_m[k] * 1e3,
@@ -123,7 +128,7 @@ pub fn report_and_write(
         );
     }
     for (k, name) in ["roll", "pitch", "yaw"].iter().enumerate() {
-        println!(
+        outln!(
             "  camera {name:<6}    {:+7.2} +- {:.2} deg  configured {:+7.2}  change {:+6.2} deg",
             r1[k],
             cal.rotation_sigma_deg[k],
@@ -131,7 +136,7 @@ pub fn report_and_write(
             r1[k] - r0[k]
         );
     }
-    println!(
+    outln!(
         "  residuals        rate {:.2} deg/s RMS over {} frames; velocity {:.4} m/s RMS over {} frames; gyro bias {:.2} {:.2} {:.2} mrad/s",
         cal.rate_residual_deg_s,
         cal.frames_rotation,
@@ -145,7 +150,7 @@ pub fn report_and_write(
         let rt = rot(&fields(t));
         let angle = (cal.mount.r_cam_body.inverse() * t.r_cam_body).angle().to_degrees();
         let dl = (cal.mount.lever_body - t.lever_body) * 1e3;
-        println!(
+        outln!(
             "  truth (sim)      T1 {:+.1} {:+.1} {:+.1} mm, rotation {:+.2} {:+.2} {:+.2} deg: T1 off by {:+.1} {:+.1} {:+.1} mm, rotation by {:.3} deg",
             t.lever_body.x * 1e3,
             t.lever_body.y * 1e3,
@@ -160,9 +165,9 @@ pub fn report_and_write(
         );
     }
     for c in cal.caveats() {
-        println!("  note: {c}");
+        outln!("  note: {c}");
     }
-    println!(
+    outln!(
         "  [mount] lever_arm_m = [{:.4}, {:.4}, {:.4}], camera_roll_deg = {:.2}, camera_pitch_deg = {:.2}, camera_yaw_deg = {:.2}",
         cfg1.lever_arm_m[0],
         cfg1.lever_arm_m[1],
@@ -185,7 +190,7 @@ pub fn report_and_write(
     }
     if let Some(p) = write_config {
         write_mount(p, &cfg1)?;
-        println!("wrote [mount] of {}", p.display());
+        outln!("wrote [mount] of {}", p.display());
     }
     Ok(cal)
 }

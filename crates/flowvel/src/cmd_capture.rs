@@ -65,7 +65,7 @@ pub fn run(a: &CaptureArgs) -> Result<()> {
         let p = d.join("frames.csv");
         std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
     }
-    println!("{stats}");
+    outln!("{stats}");
     for p in crate::camera::problems(&cfg, &stats) {
         eprintln!("warning: {p}");
     }

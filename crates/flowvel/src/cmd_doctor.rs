@@ -396,7 +396,7 @@ pub fn run(a: &DoctorArgs) -> Result<Verdict> {
         ardupilot_params,
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_text(&report);
     }
@@ -417,16 +417,16 @@ fn mark(ok: bool, configured: bool) -> &'static str {
 
 fn print_text(r: &Report) {
     let a = &r.autopilot;
-    println!("[{}] autopilot {}", mark(a.ok, a.configured), a.address);
+    outln!("[{}] autopilot {}", mark(a.ok, a.configured), a.address);
     if a.configured {
-        println!(
+        outln!(
             "      heartbeat {} (system {:?}, armed {}), bad frames {}, interval requests {} ({} acked), time sync {} round trips, offset {:?} us",
             a.heartbeat, a.system_id, a.armed, a.bad_frames, a.interval_requests, a.commands_acked, a.timesync_round_trips, a.clock_offset_us
         );
         for (name, hz) in &a.rates_hz {
             let req = a.requested_hz.get(name).copied().unwrap_or(0.0);
             let short = req > 0.0 && *hz < 0.9 * req;
-            println!(
+            outln!(
                 "      {name:<20} {hz:>7.1} Hz{}",
                 if req > 0.0 {
                     format!(" (requested {req:.0}){}", if short { "  SHORT" } else { "" })
@@ -436,44 +436,44 @@ fn print_text(r: &Report) {
             );
         }
         if let Some(q) = a.attitude_quaternion {
-            println!("      attitude q [w,x,y,z] {q:.4?}");
+            outln!("      attitude q [w,x,y,z] {q:.4?}");
         }
         if let Some(e) = a.attitude_rpy_rad {
-            println!("      attitude roll/pitch/yaw [rad] {e:.4?}");
+            outln!("      attitude roll/pitch/yaw [rad] {e:.4?}");
         }
         if let Some(w) = a.body_rates_rad_s {
-            println!("      body rates [rad/s] {w:.4?}");
+            outln!("      body rates [rad/s] {w:.4?}");
         }
         if let (Some(f), Some(g)) = (a.imu.accel_m_s2, a.imu.gyro_rad_s) {
-            println!("      IMU accel [m/s2] {f:.3?}  gyro [rad/s] {g:.4?}");
+            outln!("      IMU accel [m/s2] {f:.3?}  gyro [rad/s] {g:.4?}");
         }
     }
     if let Some(e) = &a.error {
-        println!("      {e}");
+        outln!("      {e}");
     }
     let s = &r.sonar;
-    println!("[{}] sonar {} {:#04x}", mark(s.ok, s.configured), s.bus, s.address);
+    outln!("[{}] sonar {} {:#04x}", mark(s.ok, s.configured), s.bus, s.address);
     if s.configured {
-        println!("      readings {}, last range {:?} m, NACKs {}", s.readings, s.last_range_m, s.nacks);
+        outln!("      readings {}, last range {:?} m, NACKs {}", s.readings, s.last_range_m, s.nacks);
     }
     if let Some(e) = &s.error {
-        println!("      {e}");
+        outln!("      {e}");
     }
     let c = &r.camera;
-    println!("[{}] camera {}", mark(c.ok, c.configured), c.mode);
+    outln!("[{}] camera {}", mark(c.ok, c.configured), c.mode);
     if let Some(s) = &c.summary {
-        println!("      {s}");
+        outln!("      {s}");
     }
     for p in &c.problems {
-        println!("      {p}");
+        outln!("      {p}");
     }
     if let Some(e) = &c.error {
-        println!("      {e}");
+        outln!("      {e}");
     }
     let b = &r.board;
     match (&b.model, &b.soc) {
-        (Some(m), Some(s)) => println!("[{}] board {m} ({s})", mark(b.ok, true)),
-        _ => println!("[{}] board", mark(b.ok, b.available)),
+        (Some(m), Some(s)) => outln!("[{}] board {m} ({s})", mark(b.ok, true)),
+        _ => outln!("[{}] board", mark(b.ok, b.available)),
     }
     for c in &b.checks {
         let m = match c.status {
@@ -481,23 +481,23 @@ fn print_text(r: &Report) {
             crate::board::Status::Warn => "WARN",
             crate::board::Status::Fail => "FAIL",
         };
-        println!("      {m:<4} {}: {}", c.name, c.detail);
+        outln!("      {m:<4} {}: {}", c.name, c.detail);
     }
     if let Some(n) = &b.note {
-        println!("      {n}");
+        outln!("      {n}");
     }
     match &a.firmware_version {
-        Some(v) => println!("firmware ArduPilot {v}"),
+        Some(v) => outln!("firmware ArduPilot {v}"),
         None if a.params.read => {
-            println!("firmware version unknown (no AUTOPILOT_VERSION): both names of renamed parameters tried")
+            outln!("firmware version unknown (no AUTOPILOT_VERSION): both names of renamed parameters tried")
         }
         None => {}
     }
-    println!("ArduPilot parameters for output mode {} ({}):", r.output_mode, r.ardupilot_note);
+    outln!("ArduPilot parameters for output mode {} ({}):", r.output_mode, r.ardupilot_note);
     let fmt_current = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| v.to_string());
-    println!("      {:<16} {:>8} {:>8} {:<6} {:<6} why", "NAME", "current", "required", "", "fw");
+    outln!("      {:<16} {:>8} {:>8} {:<6} {:<6} why", "NAME", "current", "required", "", "fw");
     for p in &r.ardupilot_params {
-        println!(
+        outln!(
             "      {:<16} {:>8} {:>8} {:<6} {:<6} {}",
             p.name,
             fmt_current(p.current),
@@ -508,13 +508,16 @@ fn print_text(r: &Report) {
         );
     }
     if a.params.read {
-        println!(
+        outln!(
             "      {} requests, {} answers, {} garbled, {} unasked",
-            a.params.requests_sent, a.params.answers, a.params.garbled, a.params.unsolicited
+            a.params.requests_sent,
+            a.params.answers,
+            a.params.garbled,
+            a.params.unsolicited
         );
     }
-    println!("{}", if r.ok { "all required parts answered" } else { "a required part is missing (see FAIL above)" });
+    outln!("{}", if r.ok { "all required parts answered" } else { "a required part is missing (see FAIL above)" });
     if !r.params_ok {
-        println!("a required ArduPilot parameter needs a change or is absent (see CHANGE/ABSENT above)");
+        outln!("a required ArduPilot parameter needs a change or is absent (see CHANGE/ABSENT above)");
     }
 }

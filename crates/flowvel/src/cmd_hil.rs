@@ -83,12 +83,15 @@ pub fn fly(s: &Scenario, opts: &HilOptions, quiet: bool) -> Result<FlightLog> {
 
 pub fn print_summary(s: &FlightSummary) {
     let p = |label: &str, e: &flowvel_hil::sim::AxisErrors| {
-        println!(
+        outln!(
             "  {label:<22} north {:.4}  east {:.4}  down {:.4}  horizontal {:.4}",
-            e.north, e.east, e.down, e.horizontal
+            e.north,
+            e.east,
+            e.down,
+            e.horizontal
         );
     };
-    println!(
+    outln!(
         "scenario {}: {:.1} s, {} frames exposed, {} processed, {} fixes ({:.1} %), {} dropped, {} overruns",
         s.scenario,
         s.duration_s,
@@ -103,7 +106,7 @@ pub fn print_summary(s: &FlightSummary) {
     p("p99 error [m/s]", &s.p99_err_m_s);
     p("max error [m/s]", &s.max_err_m_s);
     p("IMU alone, RMS [m/s]", &s.imu_only_rms_m_s);
-    println!(
+    outln!(
         "  timing [ms] ({}):",
         if s.timing_faithful {
             format!("timing-faithful, cpu-scale {}{}", s.cpu_scale, if s.modelled { ", modelled" } else { "" })
@@ -113,7 +116,7 @@ pub fn print_summary(s: &FlightSummary) {
     );
     for st in Stage::ALL {
         if let Some(t) = s.time_ms.get(st.name()) {
-            println!(
+            outln!(
                 "    {:<8} median {:>7.3}  p90 {:>7.3}  p99 {:>7.3}  max {:>7.3}",
                 st.name(),
                 t.median,
@@ -123,23 +126,31 @@ pub fn print_summary(s: &FlightSummary) {
             );
         }
     }
-    println!(
+    outln!(
         "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times, forced {}; tracks retried on all levels {}; link bad frames {}; sonar NACKs {}",
         s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.detect_forced, s.retracked, s.link_bad_frames, s.sonar_nacks
     );
     if s.target_cuts > 0 {
-        println!(
+        outln!(
             "  short of time: the feature target was lowered {} times (median {}, lowest {})",
-            s.target_cuts, s.feature_target_median, s.feature_target_min
+            s.target_cuts,
+            s.feature_target_median,
+            s.feature_target_min
         );
     }
     let f = &s.filter;
-    println!(
+    outln!(
         "  filter: {} accepted, {} seeded, {} re-seeded, {} awaiting a second fix, {} gated, {} too fast, {} expired",
-        f.accepted, f.seeded, f.reseeded, f.pending, f.gated, f.too_fast, f.expired
+        f.accepted,
+        f.seeded,
+        f.reseeded,
+        f.pending,
+        f.gated,
+        f.too_fast,
+        f.expired
     );
     let ap = &s.autopilot;
-    println!(
+    outln!(
         "  autopilot ({}): {} ExtNav messages ({} fixes combined), {} flow ({} without a fix), {} ranges, origin {}; navigating {:.1} % of the time; ignored by ArduPilot's rules: {}",
         ap.output,
         ap.sent.ext_nav_sent,
@@ -152,11 +163,11 @@ pub fn print_summary(s: &FlightSummary) {
         ap.ignored_total
     );
     if let Some(v) = ap.flow_velocity_rms_m_s {
-        println!("    velocity as EKF3 reads our flow (less its own gyro): RMS {v:.4} m/s against the truth");
+        outln!("    velocity as EKF3 reads our flow (less its own gyro): RMS {v:.4} m/s against the truth");
     }
     for (name, m) in &ap.acceptance.messages {
         let ign: Vec<String> = m.ignored.iter().map(|(r, n)| format!("{r} {n}")).collect();
-        println!(
+        outln!(
             "    {name:<22} received {:>6}  accepted {:>6}{}",
             m.received,
             m.accepted,
@@ -164,13 +175,15 @@ pub fn print_summary(s: &FlightSummary) {
         );
     }
     if ap.acceptance.position_resets + ap.acceptance.position_jumps > 0 {
-        println!(
+        outln!(
             "    position resets {}, jumps {} ({} without a reset)",
-            ap.acceptance.position_resets, ap.acceptance.position_jumps, ap.acceptance.jumps_without_reset
+            ap.acceptance.position_resets,
+            ap.acceptance.position_jumps,
+            ap.acceptance.jumps_without_reset
         );
     }
     for f in &s.faults {
-        println!(
+        outln!(
             "  fault {:<19} at {:>5.1} s for {:.1} s: {}  estimates during {}, stale {}, wrong {}, ranges from a dead sonar {}, resets {}, unannounced jumps {}, recovery {}",
             f.kind,
             f.start_s,
@@ -187,10 +200,10 @@ pub fn print_summary(s: &FlightSummary) {
     }
     let nf: Vec<String> = s.no_fix.iter().filter(|(_, v)| **v > 0).map(|(k, v)| format!("{k} {v}")).collect();
     if !nf.is_empty() {
-        println!("  frames without a fix: {}", nf.join(", "));
+        outln!("  frames without a fix: {}", nf.join(", "));
     }
     for n in &s.notes {
-        println!("  note: {n}");
+        outln!("  note: {n}");
     }
 }
 
@@ -229,7 +242,7 @@ pub fn publish(log: &FlightLog, json: Option<&Path>, report_dir: Option<&Path>, 
     }
     if let Some(dir) = report_dir {
         report(dir, log, &summary, format)?;
-        println!("report: {}", dir.join("index.html").display());
+        outln!("report: {}", dir.join("index.html").display());
     }
     Ok(())
 }
@@ -615,7 +628,7 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
             let v = sum.v_max_m_s;
             let capped = v >= 0.98 * top;
             let ge = if capped { ">= " } else { "" };
-            println!(
+            outln!(
                 "height {h:.1} m, {:<7} {:>5.0} fps (f {:.0} px): v_max {ge}{:.2} m/s = {ge}{:.1} d   (image-crossing bound {:.1} m/s{})",
                 mode.name(),
                 s.camera.fps,
@@ -638,7 +651,7 @@ pub fn vmax(a: &VmaxArgs) -> Result<()> {
             });
         }
     }
-    println!("reference: thesis 2.9 d (Pi 3B, Python/OpenCV); PX4FLOW 2.4 d (4 px x 400 Hz / 667 px)");
+    outln!("reference: thesis 2.9 d (Pi 3B, Python/OpenCV); PX4FLOW 2.4 d (4 px x 400 Hz / 667 px)");
     if let Some(p) = &a.json {
         write_json(
             p,

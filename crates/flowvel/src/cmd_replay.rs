@@ -136,7 +136,7 @@ pub fn run(a: &ReplayArgs) -> Result<()> {
     if let Some(dir) = &a.export_folder {
         let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));
         let n = flowvel_record::folder::write(&rec, &meta, dir)?;
-        println!("{n} frames and their inputs written to {}", dir.display());
+        outln!("{n} frames and their inputs written to {}", dir.display());
         return Ok(());
     }
     let metadata = vec![

@@ -50,7 +50,7 @@ pub fn run(args: &SolveArgs) -> Result<()> {
     let mut text = String::new();
     std::io::stdin().read_to_string(&mut text).context("reading stdin")?;
     let out = solve_text(&text, args)?;
-    println!("{}", serde_json::to_string(&out)?);
+    outln!("{}", serde_json::to_string(&out)?);
     Ok(())
 }
 

@@ -157,7 +157,7 @@ pub fn track(args: &TrackArgs) -> Result<()> {
         let ok = st[i].is_tracked();
         let _ = writeln!(s, "{},{},{},{},{},{}", pts[i][0], pts[i][1], next[i][0], next[i][1], u8::from(ok), err[i]);
     }
-    print!("{s}");
+    out!("{s}");
     Ok(())
 }
 
@@ -378,7 +378,7 @@ pub fn track_seq(args: &TrackSeqArgs) -> Result<()> {
             tot.push(ms(t0, t2) + ms(t2b, t3));
         }
     }
-    print!("{out}");
+    out!("{out}");
     let summary = SeqSummary {
         frames: files.len(),
         time_ms: SeqTimes {

@@ -560,9 +560,9 @@ pub fn import_cmd(a: &ImportArgs) -> Result<()> {
     let keys = camera_keys(&k, mode);
     match &a.write {
         None => {
-            println!("[camera]");
+            outln!("[camera]");
             for (key, value) in keys.iter().filter(|(k, _)| *k != "intrinsics_file") {
-                println!("{key} = {value}");
+                outln!("{key} = {value}");
             }
         }
         Some(p) => {

@@ -7,6 +7,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+// First: the output macros are used by every module below.
+#[macro_use]
+mod out;
 mod board;
 mod camera;
 mod cmd_calibrate;
@@ -93,7 +96,7 @@ fn config_cmd(a: &ConfigArgs) -> anyhow::Result<()> {
         ConfigCmd::Check { file } => {
             let c = config::Config::load(file)?;
             c.runtime()?;
-            println!(
+            outln!(
                 "{}: ok (output {}, camera {} {}x{} at {} fps)",
                 file.display(),
                 c.autopilot.output,
@@ -105,7 +108,7 @@ fn config_cmd(a: &ConfigArgs) -> anyhow::Result<()> {
             Ok(())
         }
         ConfigCmd::Default => {
-            print!("{}", config::DEFAULT_TOML);
+            out!("{}", config::DEFAULT_TOML);
             Ok(())
         }
         ConfigCmd::ImportIntrinsics(a) => intrinsics::import_cmd(a),

@@ -48,7 +48,7 @@ pub fn print_recording(r: &flowvel_record::RecordReport) {
     if r.path.is_empty() {
         return; // live view only
     }
-    println!(
+    outln!(
         "recording: {} ({} messages, {:.1} MB, {} dropped{})",
         r.path,
         r.written,

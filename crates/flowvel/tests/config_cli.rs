@@ -100,3 +100,33 @@ fn doctor_board_check_is_not_available_here() {
     let text = flowvel(&["doctor", "--only", "board", "--seconds", "0.1"]);
     assert!(String::from_utf8_lossy(&text.stdout).contains("[--] board"));
 }
+
+/// `flowvel hil | head -1`: a reader that goes away ends the output, not the
+/// program (Rust ignores SIGPIPE, and `println!` panics on EPIPE). The pipe's
+/// read end is closed before the flight ends, so every write fails.
+#[test]
+fn a_closed_stdout_ends_the_output_not_the_run() {
+    let dir = std::env::temp_dir().join(format!("flowvel-pipe-{}", std::process::id()));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flowvel"))
+        .args(["hil", "--duration", "0.5", "--report"])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    assert!(!err.contains("panicked"), "{err}");
+    // The work after the first line was still done.
+    assert!(dir.join("frames.csv").is_file(), "no report in {}", dir.display());
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Any other failure of stdout (a full disk) is one warning, no panic.
+    let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_flowvel")).args(["config", "default"]).stdout(full).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && !err.contains("panicked"), "{:?}: {err}", out.status);
+    assert_eq!(err.matches("standard output failed").count(), 1, "{err}");
+}

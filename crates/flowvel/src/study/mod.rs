@@ -141,9 +141,9 @@ pub const STUDIES: &[Study] = &[
 pub fn run(args: &StudyArgs) -> Result<()> {
     if args.list {
         for s in STUDIES {
-            println!("{:<12} {}", s.name, s.title);
+            outln!("{:<12} {}", s.name, s.title);
         }
-        println!("{:<12} every study above", "all");
+        outln!("{:<12} every study above", "all");
         return Ok(());
     }
     let Some(name) = args.name.as_deref() else { bail!("name a study (see --list)") };
@@ -173,7 +173,7 @@ pub fn run(args: &StudyArgs) -> Result<()> {
         let files = (s.run)(&mut ctx)?;
         ctx.done();
         for f in files {
-            println!("{}", f.display());
+            outln!("{}", f.display());
         }
     }
     Ok(())
