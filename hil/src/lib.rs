@@ -11,6 +11,7 @@
 pub mod ardupilot;
 pub mod calib;
 pub mod devices;
+pub mod probe;
 pub mod replay;
 pub mod scenario;
 pub mod scene;

@@ -101,6 +101,11 @@ pub struct FrameRecord {
     pub detect_px: usize,
     /// The top-up's entering strips were cut to what fit the frame.
     pub strips_capped: bool,
+    /// The host probe's CPU time after this frame, µs (timing-faithful
+    /// flights; [`crate::probe`]).
+    pub probe_us: Option<f64>,
+    /// The frame took longer than the frame interval.
+    pub overrun: bool,
     /// The loop's feature target after the frame (lowered when short of time).
     pub target: usize,
     pub fix: bool,
@@ -490,6 +495,8 @@ impl Hil {
         const STEP_US: u64 = 1000;
         let end_us = (self.duration_s * 1e6) as u64;
         let mut scorer = Scorer::default();
+        // The host's speed matters only where compute reaches the clock.
+        let mut probe = if self.faithful { crate::probe::HostProbe::new() } else { None };
         let mut snapshot = None;
         let mut next_progress = 0u64;
         let mut frame_index = 0u64;
@@ -548,11 +555,15 @@ impl Hil {
             if let Some(h) = self.step_hook.as_mut() {
                 h(&self.runtime, out.as_ref());
             }
+            let processed = out.is_some();
             let world = &self.world;
             scorer.after_step(&self.runtime, now, out, &|t| {
                 let tr = world.truth(t);
                 Some((tr.v_ned, -tr.p_ned.z))
             });
+            if let (true, Some(p), Some(f)) = (processed, probe.as_mut(), scorer.frames.last_mut()) {
+                f.probe_us = p.run();
+            }
             if now >= next_progress {
                 progress(now as f64 / end_us.max(1) as f64);
                 next_progress = now + end_us / 100 + 1;
@@ -619,8 +630,10 @@ pub struct Scorer {
     pub notes: Vec<String>,
     /// Truth minus IMU integral at the first IMU sample: the IMU-only baseline's start.
     v0: Option<Vector3<f64>>,
-    /// The loop's top-up count after the last frame: a frame that changed it topped up.
+    /// The loop's top-up and overrun counts after the last frame: a frame
+    /// that changed one topped up or overran.
     detect_runs: u64,
+    overruns: u64,
 }
 
 impl Scorer {
@@ -644,8 +657,9 @@ impl Scorer {
         let fs = rt.features();
         let tracked = fs.tracks().iter().filter(|t| t.status.is_tracked()).count();
         let fix = matches!(o, FrameOutcome::Fix { .. });
-        let topped_up = rt.counters.detect_runs != self.detect_runs;
-        self.detect_runs = rt.counters.detect_runs;
+        let c = &rt.counters;
+        let (topped_up, overrun) = (c.detect_runs != self.detect_runs, c.overruns != self.overruns);
+        (self.detect_runs, self.overruns) = (c.detect_runs, c.overruns);
         let top_up = fs.last_top_up();
         self.frames.push(FrameRecord {
             t_s: now as f64 * 1e-6,
@@ -654,6 +668,8 @@ impl Scorer {
             retracked: fs.last_retracked(),
             detect_px: if topped_up { top_up.scored_px } else { 0 },
             strips_capped: topped_up && top_up.strips_capped,
+            probe_us: None,
+            overrun,
             target: rt.feature_target(),
             fix,
             outcome: match o {
@@ -805,6 +821,9 @@ pub struct FlightSummary {
     pub imu_only_rms_m_s: AxisErrors,
     pub time_ms: std::collections::BTreeMap<String, Summary>,
     pub overruns: u64,
+    /// How fast the host ran, and the overruns in frames it ran at speed
+    /// (timing-faithful flights; [`crate::probe`]).
+    pub host: Option<crate::probe::HostSpeed>,
     pub detect_deferred: u64,
     /// Top-ups run over budget because tracking was starving.
     pub detect_forced: u64,
@@ -1010,6 +1029,7 @@ impl FlightLog {
             imu_only_rms_m_s: imu_rms,
             time_ms,
             overruns: c.overruns,
+            host: crate::probe::host_speed(&self.frames),
             detect_deferred: c.detect_deferred,
             detect_forced: c.detect_forced,
             target_cuts: c.target_cuts,

@@ -248,6 +248,11 @@ fn cpu_read_us() -> f64 {
     })
 }
 
+/// This thread's CPU time, µs (`None` where the platform has no such clock).
+pub fn thread_cpu_us() -> Option<f64> {
+    thread_cpu_ns().map(|ns| ns as f64 * 1e-3)
+}
+
 /// This thread's CPU time, ns (CLOCK_THREAD_CPUTIME_ID); counts the read.
 #[cfg(unix)]
 fn thread_cpu_ns() -> Option<u64> {

@@ -130,6 +130,19 @@ pub fn print_summary(s: &FlightSummary) {
         "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times, forced {}; tracks retried on all levels {}; link bad frames {}; sonar NACKs {}",
         s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.detect_forced, s.retracked, s.link_bad_frames, s.sonar_nacks
     );
+    if let Some(h) = &s.host {
+        outln!(
+            "  host speed (a fixed workload after each frame, {:.0} us at best): median {:.2}x its best, p90 {:.2}x; \
+             {} frames ran within {:.2}x, {} of them overran ({:.2} %)",
+            h.probe_best_us,
+            h.slowdown_median,
+            h.slowdown_p90,
+            h.frames_at_speed,
+            flowvel_hil::probe::AT_SPEED,
+            h.overruns_at_speed,
+            100.0 * h.overruns_at_speed as f64 / h.frames_at_speed.max(1) as f64
+        );
+    }
     if s.target_cuts > 0 {
         outln!(
             "  short of time: the feature target was lowered {} times (median {}, lowest {})",
@@ -428,7 +441,8 @@ pub fn report(dir: &Path, log: &FlightLog, s: &FlightSummary, format: Format) ->
 /// script that looks for the frames that overran.
 fn write_frames_csv(p: &Path, frames: &[flowvel_hil::sim::FrameRecord]) -> Result<()> {
     use std::fmt::Write as _;
-    let mut out = String::from("t_s,features,tracked,retracked,detect_px,strips_capped,target,outcome");
+    let mut out =
+        String::from("t_s,features,tracked,retracked,detect_px,strips_capped,probe_us,overrun,target,outcome");
     for st in Stage::ALL {
         let _ = write!(out, ",{}_us", st.name());
     }
@@ -436,13 +450,15 @@ fn write_frames_csv(p: &Path, frames: &[flowvel_hil::sim::FrameRecord]) -> Resul
     for f in frames {
         let _ = write!(
             out,
-            "{:.6},{},{},{},{},{},{},{}",
+            "{:.6},{},{},{},{},{},{},{},{},{}",
             f.t_s,
             f.features,
             f.tracked,
             f.retracked,
             f.detect_px,
             u8::from(f.strips_capped),
+            f.probe_us.map_or(String::new(), |p| format!("{p:.1}")),
+            u8::from(f.overrun),
             f.target,
             f.outcome
         );
