@@ -863,13 +863,13 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         outcome
     }
 
-    /// How many short cells a full detection pass may score this frame: as
-    /// many as fit in what is left of `load.high` of the frame interval, at
-    /// least one. Unlimited when compute takes no time on the loop's clock
-    /// (deterministic runs stay as they were).
+    /// How many units (quarter cells) of a full detection pass may be scored
+    /// this frame: as many as fit in what is left of `load.high` of the
+    /// frame interval, at least one. Unlimited when compute takes no time on
+    /// the loop's clock (deterministic runs stay as they were).
     fn full_pass_cells(&self, start: Mark, pyr_us_per_px: f64) -> usize {
         match self.detect_px_until(self.cfg.load.high, start, pyr_us_per_px) {
-            Some(px) => (px / self.fs.cell_px().max(1) as f64).floor().max(1.0) as usize,
+            Some(px) => (px / self.fs.pass_unit_px().max(1) as f64).floor().max(1.0) as usize,
             None => usize::MAX,
         }
     }

@@ -632,11 +632,15 @@ impl FeatureSet {
         self.feats.truncate(keep);
     }
 
-    /// Caps the short cells one full pass scores (at least 1; `usize::MAX`,
-    /// the default, for all): a full pass costs per pixel, and on a slow
-    /// core the whole image is several frame intervals, so a loop short of
-    /// time spreads it over frames. Until every short cell had its turn the
-    /// next call scores whole cells again.
+    /// Caps the units one full pass scores (at least 1; `usize::MAX`, the
+    /// default, for all): a full pass costs per pixel, and on a slow core
+    /// the whole image is several frame intervals, so a loop short of time
+    /// spreads it over frames. Capped, the unit is a quarter of a short cell
+    /// ([`FeatureSet::pass_unit_px`]), visited across the cells before the
+    /// next quarter of any: a whole cell of a 640x480 grid of 4x3 is about
+    /// 1.1 ms on a Pi-class core (`dash200` at --cpu-scale 8), most of the
+    /// time a starving frame has left. Until every short unit had its turn
+    /// the next call scores whole regions again.
     pub fn set_full_pass_cells(&mut self, k: usize) {
         self.full_cells = k.max(1);
     }
@@ -653,9 +657,10 @@ impl FeatureSet {
         self.strip_cap = px;
     }
 
-    /// Pixels of one grid cell (the unit of [`FeatureSet::set_full_pass_cells`]).
-    pub fn cell_px(&self) -> usize {
-        (self.width / self.params.grid_cols) * (self.height / self.params.grid_rows)
+    /// Pixels of one unit of a capped full pass (a quarter grid cell, see
+    /// [`FeatureSet::set_full_pass_cells`]).
+    pub fn pass_unit_px(&self) -> usize {
+        (self.width / self.params.grid_cols / 2) * (self.height / self.params.grid_rows / 2)
     }
 
     /// The current target (see [`FeatureSet::set_target`]).
@@ -763,9 +768,14 @@ impl FeatureSet {
         self.pts.clear();
         self.pts.extend(self.feats.iter().map(|f| f.pos));
         let mut added = 0;
-        let (mut scored, start) = (0, if within_regions { 0 } else { self.full_from % cells });
-        for k in 0..cells {
-            let c = (start + k) % cells;
+        // A capped full pass scores quarter cells, unit u being quarter
+        // u / cells of cell u % cells (see `set_full_pass_cells`).
+        let quarters = !within_regions && self.full_cells != usize::MAX;
+        let units = if quarters { 4 * cells } else { cells };
+        let (mut scored, start) = (0, if within_regions { 0 } else { self.full_from % units });
+        for k in 0..units {
+            let u = (start + k) % units;
+            let c = u % cells;
             if added >= room {
                 break;
             }
@@ -776,12 +786,12 @@ impl FeatureSet {
             if !within_regions {
                 if scored == self.full_cells {
                     self.report.partial = true;
-                    self.full_from = c;
+                    self.full_from = u;
                     break;
                 }
                 scored += 1;
             }
-            let rect = self.cell_rect(c);
+            let rect = if quarters { quarter(self.cell_rect(c), u / cells) } else { self.cell_rect(c) };
             self.cell_regions.clear();
             if within_regions {
                 for r in &self.regions {
@@ -807,6 +817,7 @@ impl FeatureSet {
                 self.pts.push(p);
                 self.next_id += 1;
             }
+            self.cell_count[c] += n;
             added += n;
         }
         Ok(added)
@@ -837,6 +848,14 @@ impl FeatureSet {
         self.enter = [0.0; 4];
         self.stale = true;
     }
+}
+
+/// Quarter `q` (0-3: top left, top right, bottom left, bottom right) of `r`.
+fn quarter(r: Rect, q: usize) -> Rect {
+    let (mx, my) = ((r.x0 + r.x1) / 2, (r.y0 + r.y1) / 2);
+    let (x0, x1) = if q % 2 == 0 { (r.x0, mx) } else { (mx, r.x1) };
+    let (y0, y1) = if q / 2 == 0 { (r.y0, my) } else { (my, r.y1) };
+    Rect { x0, y0, x1, y1 }
 }
 
 fn apply(m: &[f64; 6], p: [f32; 2]) -> [f64; 2] {

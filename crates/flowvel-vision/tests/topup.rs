@@ -345,39 +345,59 @@ fn few_features_after_the_strips_fall_back_to_whole_cells() {
     assert!(FeatureSet::new(W, H, params(1.5)).is_err());
 }
 
+/// Capped, a full pass scores quarter cells, a few a call, across the cells
+/// before the next quarter of any, and ends with every cell holding what one
+/// uncapped pass gave it, the minimum distance kept between all.
 #[test]
-fn a_capped_full_pass_spreads_over_calls_and_ends_where_one_pass_does() {
+fn a_capped_full_pass_spreads_quarter_cells_over_calls_and_fills_every_cell() {
     let img = frame(0, None);
-    let mut one = FeatureSet::new(W, H, params(0.0)).unwrap();
+    let p = params(0.0);
+    let mut one = FeatureSet::new(W, H, p).unwrap();
     one.load_frame(&img.view()).unwrap();
     one.top_up(60).unwrap();
-    let whole: Vec<[f32; 2]> = one.features().iter().map(|f| f.pos).collect();
-    assert!(!one.last_top_up().partial && whole.len() >= 50, "{}", whole.len());
+    let per_cell = |fs: &FeatureSet| {
+        let mut n = vec![0usize; p.grid_cols * p.grid_rows];
+        for f in fs.features() {
+            let c = (0..n.len()).find(|&c| cell_rect(c, &p).contains(f.pos)).unwrap();
+            n[c] += 1;
+        }
+        n
+    };
+    assert!(!one.last_top_up().partial && one.features().len() >= 50, "{}", one.features().len());
 
-    let mut capped = FeatureSet::new(W, H, params(0.0)).unwrap();
+    let mut capped = FeatureSet::new(W, H, p).unwrap();
     capped.set_full_pass_cells(2);
     capped.load_frame(&img.view()).unwrap();
-    let cell = capped.cell_px();
+    let unit = capped.pass_unit_px();
+    assert_eq!(unit, (W / p.grid_cols / 2) * (H / p.grid_rows / 2));
     let mut calls = 0;
     loop {
         capped.top_up(60).unwrap();
         calls += 1;
         let r = capped.last_top_up();
-        assert!(r.full && r.scored_px <= 2 * 2 * cell, "call {calls}: {r:?}");
+        // Two quarters and the detector's margins: well under one cell.
+        assert!(r.full && r.scored_px <= 2 * 2 * unit, "call {calls}: {r:?}");
+        if calls == 1 {
+            // The first two units are in two different cells.
+            let n = per_cell(&capped);
+            assert_eq!(n.iter().filter(|&&k| k > 0).count(), 2, "{n:?}");
+        }
         if !r.partial {
             break;
         }
-        assert!(calls < 12, "never finished");
+        assert!(calls < 24, "never finished");
     }
-    // 12 cells, two a call: six calls, the same corners (cells do not interact:
-    // each takes its share away from the features found so far).
+    // 12 cells of rich texture, each filled from its first quarter: six calls.
     assert_eq!(calls, 6);
-    let mut a = whole.clone();
-    let mut b: Vec<[f32; 2]> = capped.features().iter().map(|f| f.pos).collect();
-    let key = |p: &[f32; 2]| (p[1].to_bits(), p[0].to_bits());
-    a.sort_by_key(key);
-    b.sort_by_key(key);
-    assert_eq!(a, b);
+    assert_eq!(per_cell(&capped), per_cell(&one));
+    let f = capped.features();
+    let md = p.detect.min_distance;
+    for (i, a) in f.iter().enumerate() {
+        for b in &f[i + 1..] {
+            let d = (a.pos[0] - b.pos[0]).hypot(a.pos[1] - b.pos[1]);
+            assert!(d >= md, "{:?} {:?} {d}", a.pos, b.pos);
+        }
+    }
 }
 
 #[test]
