@@ -4,10 +4,12 @@
 //! turns it into an MCAP file with Foxglove's well-known JSON schemas
 //! (`foxglove.RawImage`, `foxglove.ImageAnnotations`) and plain JSON
 //! channels for everything else, so the Foxglove app shows it without
-//! set-up. The loop never waits for the writer: records go through a bounded
-//! queue with `try_send`, a full queue drops the record and counts it, and
-//! image buffers are recycled through a second queue so the steady state
-//! allocates nothing on the loop's thread. A write error (disk full, an
+//! set-up. The flying loop never waits for the writer: records go through a
+//! bounded queue with `try_send`, a full queue drops the record and counts
+//! it, and image buffers are recycled through a second queue so the steady
+//! state allocates nothing on the loop's thread. A loop on a simulated clock
+//! (`flowvel replay`) asks for [`RecordOptions::lossless`] instead: it waits
+//! for the writer, so a recording of a replay misses nothing. A write error (disk full, an
 //! unwritable path) stops the recorder with its reason; the flight goes on.
 //!
 //! What the loop *read* is recorded as it came (the MAVLink bytes from the
@@ -79,12 +81,17 @@ pub struct RecordOptions {
     /// Frames as lossless PNG (`foxglove.CompressedImage` on
     /// `/camera/image/compressed`, encoded on the writer thread) instead of raw.
     pub png: bool,
+    /// Wait for the writer instead of dropping (a full queue, no free image
+    /// buffer): for loops whose clock is simulated, where waiting changes
+    /// nothing but the wall time. A replay runs faster than the writer can
+    /// write and dropped up to half its frames otherwise. Never on a flying loop.
+    pub lossless: bool,
 }
 
 impl Default for RecordOptions {
     /// Nowhere to write yet; every frame, raw.
     fn default() -> Self {
-        Self { path: None, live: None, frame_every: 1, queue: 4096, image_buffers: 16, png: false }
+        Self { path: None, live: None, frame_every: 1, queue: 4096, image_buffers: 16, png: false, lossless: false }
     }
 }
 
@@ -227,6 +234,7 @@ pub struct Recorder {
     point_buffers_made: Cell<usize>,
     max_buffers: usize,
     frame_every: u32,
+    lossless: bool,
     frames_seen: Cell<u64>,
     now: Cell<Micros>,
     dropped: Cell<u64>,
@@ -283,6 +291,7 @@ impl Recorder {
             point_buffers_made: Cell::new(0),
             max_buffers: opts.image_buffers.max(1),
             frame_every: opts.frame_every,
+            lossless: opts.lossless,
             frames_seen: Cell::new(0),
             now: Cell::new(0),
             dropped: Cell::new(0),
@@ -315,6 +324,11 @@ impl Recorder {
     fn send(&self, r: Record) {
         let tx = self.tx.borrow();
         let Some(tx) = tx.as_ref() else { return };
+        if self.lossless {
+            // Fails only once the writer has gone (its reason is in `stopped`).
+            let _ = tx.send(r);
+            return;
+        }
         match tx.try_send(r) {
             Ok(()) => {}
             Err(TrySendError::Full(r)) => {
@@ -364,6 +378,13 @@ impl Recorder {
         if made.get() < self.max_buffers {
             made.set(made.get() + 1);
             return Some(Vec::new());
+        }
+        if self.lossless {
+            // The writer hands every buffer back after writing it; an error
+            // here means it has gone, and the frame is dropped as below.
+            if let Ok(b) = pool.recv() {
+                return Some(b);
+            }
         }
         self.dropped.set(self.dropped.get() + 1);
         None

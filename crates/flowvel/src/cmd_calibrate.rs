@@ -227,7 +227,7 @@ fn from_recording(p: &Path, m: &MountArgs) -> Result<()> {
         export_folder: None,
         quiet: m.quiet,
     };
-    let (cfg, scenario, rotation) = crate::cmd_replay::loop_config(&rec, &args)?;
+    let crate::cmd_replay::LoopSetup { cfg, scenario, rotation, .. } = crate::cmd_replay::loop_config(&rec, &args)?;
     let configured = cfg.mount;
     let mut obs = Vec::new();
     let pb = crate::cmd_hil::progress_bar(m.quiet, "replay");

@@ -77,10 +77,24 @@ fn apply_sets(mut text: String, sets: &[String]) -> Result<String> {
     Ok(text)
 }
 
-/// The loop a recording asks for, with the command line's changes, the
-/// scenario of a HIL recording, and the sensor's image rotation, deg (the
-/// loop's mount includes it; a folder's mount is the delivered image's, 0).
-pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Option<Scenario>, u32)> {
+/// The loop a recording asks for, with the command line's changes.
+#[derive(Debug)]
+pub struct LoopSetup {
+    pub cfg: RuntimeConfig,
+    /// The scenario of a HIL recording.
+    pub scenario: Option<Scenario>,
+    /// The sensor's image rotation, deg (the loop's mount includes it; a
+    /// folder's mount is the delivered image's, 0).
+    pub rotation: u32,
+    /// What a recording of this replay must carry besides `source`,
+    /// `scenario` and `camera_rotation` to rebuild the same loop: the
+    /// configuration as used (after `--config` and `--set`), HIL flags, a
+    /// folder's camera and mount.
+    pub carry: Vec<(&'static str, String)>,
+}
+
+/// The loop a recording asks for; see [`LoopSetup`].
+pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<LoopSetup> {
     let meta = |k: &str| rec.metadata.get(k).cloned();
     // The frames were turned as they were recorded, whatever a config says
     // now; a recording without the key predates the rotation (0).
@@ -94,8 +108,14 @@ pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Op
             let flag = |k: &str| meta(k).and_then(|v| v.parse::<bool>().ok());
             let opts =
                 HilOptions { reject: flag("reject"), rs_compensation: flag("rs_compensation"), ..Default::default() };
+            let mut carry = Vec::new();
+            for (k, v) in [("reject", opts.reject), ("rs_compensation", opts.rs_compensation)] {
+                if let Some(v) = v {
+                    carry.push((k, v.to_string()));
+                }
+            }
             let rotation = s.camera.rotation;
-            Ok((flowvel_hil::sim::runtime_config(&s, &opts)?, Some(s), rotation))
+            Ok(LoopSetup { cfg: flowvel_hil::sim::runtime_config(&s, &opts)?, scenario: Some(s), rotation, carry })
         }
         Some("run") | Some("folder") | None => {
             let text = match (&a.config, meta("config")) {
@@ -103,14 +123,17 @@ pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<(RuntimeConfig, Op
                 (None, Some(t)) => t,
                 (None, None) => crate::config::DEFAULT_TOML.to_string(),
             };
-            let cfg = Config::parse(&apply_sets(set_toml(&text, &recorded)?, &a.set)?)?;
+            let text = apply_sets(set_toml(&text, &recorded)?, &a.set)?;
+            let cfg = Config::parse(&text)?;
             let mut rt = cfg.runtime()?;
             let mut rotation = cfg.camera.rotation;
+            let mut carry = vec![("config", text)];
             if let Some(m) = &rec.folder {
                 rt = folder_config(rt, m).map_err(|e| anyhow::anyhow!(e))?;
                 rotation = 0;
+                carry.push((FOLDER_KEY, toml::to_string(m).context("writing the folder's recording.toml")?));
             }
-            Ok((rt, None, rotation))
+            Ok(LoopSetup { cfg: rt, scenario: None, rotation, carry })
         }
         Some(other) => bail!("recording from `{other}`: this version reads hil, run and folder recordings"),
     }
@@ -125,14 +148,26 @@ pub fn recorded_rotation(rec: &Recording) -> Result<u32> {
     }
 }
 
+/// Metadata key of a folder's `recording.toml` in an MCAP re-recorded from
+/// a folder replay, so that its replay has the folder's camera and mount.
+const FOLDER_KEY: &str = "recording_toml";
+
 /// A recording from an MCAP file or a folder.
 pub fn read_input(p: &std::path::Path) -> Result<Recording> {
-    Ok(if p.is_dir() { flowvel_record::folder::read(p)? } else { flowvel_record::read::read_mcap(p)? })
+    if p.is_dir() {
+        return Ok(flowvel_record::folder::read(p)?);
+    }
+    let mut rec = flowvel_record::read::read_mcap(p)?;
+    if let Some(t) = rec.metadata.get(FOLDER_KEY) {
+        let m = toml::from_str(t).with_context(|| format!("{}: the recorded folder's recording.toml", p.display()))?;
+        rec.folder = Some(m);
+    }
+    Ok(rec)
 }
 
 pub fn run(a: &ReplayArgs) -> Result<()> {
     let rec = read_input(&a.input)?;
-    let (cfg, scenario, rotation) = loop_config(&rec, a)?;
+    let LoopSetup { cfg, scenario, rotation, carry } = loop_config(&rec, a)?;
     if let Some(dir) = &a.export_folder {
         let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));
         let n = flowvel_record::folder::write(&rec, &meta, dir)?;
@@ -145,8 +180,12 @@ pub fn run(a: &ReplayArgs) -> Result<()> {
         ("scenario", scenario.as_ref().map(|s| s.source_text.clone()).unwrap_or_default()),
         ("scenario_name", scenario.as_ref().map(|s| s.name.clone()).unwrap_or_default()),
         ("camera_rotation", rotation.to_string()),
+        ("version", env!("CARGO_PKG_VERSION").to_string()),
     ];
-    let opts = ReplayOptions { record: a.record.options(), scenario, metadata };
+    let metadata = metadata.into_iter().chain(carry).collect();
+    // The replay's clock is simulated: its recorder waits for the writer.
+    let record = a.record.options().map(|o| flowvel_record::RecordOptions { lossless: true, ..o });
+    let opts = ReplayOptions { record, scenario, metadata };
     let pb = progress_bar(a.quiet, "replay");
     let log = replay(&rec, cfg, &opts, &mut |f| pb.set_position((f * 1000.0) as u64))?;
     pb.finish_and_clear();

@@ -92,3 +92,42 @@ fn calibrate_mount_from_a_recording() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A replay recorded again (`replay --record`) replays to the same figures:
+/// the re-recording carries what rebuilds the loop (a HIL flag given on the
+/// command line, a folder's camera and mount, the configuration as used),
+/// not only the frames.
+#[test]
+fn a_replay_recorded_again_replays_the_same() {
+    let dir = std::env::temp_dir().join(format!("flowvel-rerecord-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let run = |args: &[&str]| {
+        let o = flowvel(args);
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let out = String::from_utf8_lossy(&o.stdout).to_string();
+        // A replay's recorder waits for its writer: nothing is dropped.
+        if args[0] == "replay" && args.contains(&"--record") {
+            assert!(out.contains(" 0 dropped"), "{args:?}: {out}");
+        }
+    };
+    let same = |a: &str, b: &str| {
+        let (x, y) = (json(&dir.join(a)), json(&dir.join(b)));
+        assert!(x["fixes"].as_u64().unwrap() > 50, "{a}: {}", x["fixes"]);
+        assert_eq!((&x["fixes"], &x["rms_m_s"]), (&y["fixes"], &y["rms_m_s"]), "{a} vs {b}");
+    };
+    // Rejection off by a flag, not by the scenario: only the metadata says so.
+    let hil = ["hil", "--scenario", "canyon", "--duration", "3", "--quiet", "--reject", "false"];
+    run(&[&hil[..], &["--record", &p("c.mcap"), "--json", &p("hil.json")]].concat());
+    run(&["replay", &p("c.mcap"), "--quiet", "--record", &p("r.mcap"), "--json", &p("r.json")]);
+    run(&["replay", &p("r.mcap"), "--quiet", "--json", &p("rr.json")]);
+    same("hil.json", "r.json");
+    same("r.json", "rr.json");
+
+    run(&["replay", &p("c.mcap"), "--export-folder", &p("folder")]);
+    run(&["replay", &p("folder"), "--quiet", "--record", &p("f.mcap"), "--json", &p("f.json")]);
+    run(&["replay", &p("f.mcap"), "--quiet", "--json", &p("ff.json")]);
+    same("f.json", "ff.json");
+    let _ = std::fs::remove_dir_all(&dir);
+}
