@@ -827,6 +827,8 @@ pub struct FlightSummary {
     pub detect_deferred: u64,
     /// Top-ups run over budget because tracking was starving.
     pub detect_forced: u64,
+    /// What the top-ups scored (as `frames.csv` has it per frame).
+    pub detection: DetectionSummary,
     /// Frames after which the loop lowered its feature target for time,
     /// and the target's median and smallest value over the processed frames.
     pub target_cuts: u64,
@@ -856,6 +858,23 @@ pub struct FlightSummary {
     pub v_max_m_s: f64,
     pub v_max_over_d: f64,
     pub notes: Vec<String>,
+}
+
+/// The top-ups of a flight: how many ran, the pixels they scored, and how
+/// many had their strips cut short by the time budget.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct DetectionSummary {
+    pub top_ups: u64,
+    pub scored_px: u64,
+    pub strips_capped: u64,
+}
+
+impl DetectionSummary {
+    fn of(frames: &[FrameRecord], top_ups: u64) -> Self {
+        let scored_px = frames.iter().map(|f| f.detect_px as u64).sum();
+        let strips_capped = frames.iter().filter(|f| f.strips_capped).count() as u64;
+        Self { top_ups, scored_px, strips_capped }
+    }
 }
 
 /// 99th percentile of the absolute error per axis.
@@ -1032,6 +1051,7 @@ impl FlightLog {
             host: crate::probe::host_speed(&self.frames),
             detect_deferred: c.detect_deferred,
             detect_forced: c.detect_forced,
+            detection: DetectionSummary::of(&self.frames, c.detect_runs),
             target_cuts: c.target_cuts,
             feature_target_median: median_target,
             feature_target_min: targets.first().copied().unwrap_or(0),

@@ -11,11 +11,18 @@ fn fly_modelled(s: &Scenario, scale: f64) -> flowvel_hil::FlightSummary {
     Hil::build(s, &opts).unwrap().run(&mut |_| {}).summary()
 }
 
+/// The modelled x8 `dash200` flight, flown once for the tests that read it
+/// (it is deterministic: `modelled_timing_is_deterministic`).
+fn dash200_x8() -> &'static flowvel_hil::FlightSummary {
+    static R: std::sync::OnceLock<flowvel_hil::FlightSummary> = std::sync::OnceLock::new();
+    R.get_or_init(|| fly_modelled(&Scenario::load("dash200").unwrap(), 8.0))
+}
+
 #[test]
 fn a_pi_class_core_at_200_fps_drops_frames_not_accuracy() {
     let s = Scenario::load("dash200").unwrap();
     for scale in [8.0, 10.0] {
-        let r = fly_modelled(&s, scale);
+        let r = if scale == 8.0 { dash200_x8().clone() } else { fly_modelled(&s, scale) };
         let ctx = format!("scale {scale}: {:?} max {:?} no_fix {:?}", r.rms_m_s, r.max_err_m_s, r.no_fix);
         assert!(r.dropped > 0 && r.overruns > 0, "the case must overload: {ctx}");
         assert!(r.max_err_m_s.horizontal <= 0.5, "{ctx}");
@@ -40,14 +47,21 @@ fn modelled_timing_is_deterministic() {
 #[test]
 fn short_of_time_the_loop_keeps_fewer_features_never_when_time_is_free() {
     let s = Scenario::load("dash200").unwrap();
-    let r = fly_modelled(&s, 8.0);
+    let r = dash200_x8();
     assert!(r.target_cuts > 0, "the target must come down: {r:?}");
     // Down to the floor, no lower (LoadBudget::default().min_features).
     assert_eq!(r.feature_target_min, 40, "{r:?}");
-    // A deterministic run's compute takes no time: the target stays.
+    // The top-ups score what is new, not the image (640x480), and some of
+    // them are cut short for time.
+    let dt = r.detection;
+    assert!(dt.top_ups > 50 && dt.scored_px > 0 && dt.strips_capped > 0, "{dt:?}");
+    assert!(dt.scored_px < dt.top_ups * 640 * 480 / 4, "{dt:?}");
+    // A deterministic run's compute takes no time: the target stays, and
+    // no top-up is cut short.
     let opts = HilOptions { duration_s: Some(3.0), ..Default::default() };
     let d = Hil::build(&s, &opts).unwrap().run(&mut |_| {}).summary();
     assert_eq!((d.target_cuts, d.feature_target_min), (0, 100), "{d:?}");
+    assert!(d.detection.top_ups > 0 && d.detection.strips_capped == 0, "{:?}", d.detection);
 }
 
 #[test]

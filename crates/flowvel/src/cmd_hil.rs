@@ -130,6 +130,14 @@ pub fn print_summary(s: &FlightSummary) {
         "  v_max found {:.2} m/s = {:.1} d (thesis 2.9 d); detection deferred {} times, forced {}; tracks retried on all levels {}; link bad frames {}; sonar NACKs {}",
         s.v_max_m_s, s.v_max_over_d, s.detect_deferred, s.detect_forced, s.retracked, s.link_bad_frames, s.sonar_nacks
     );
+    let d = &s.detection;
+    outln!(
+        "  detection: {} top-ups scored {:.2} Mpx ({:.0} px each), {} with their strips cut short for time",
+        d.top_ups,
+        d.scored_px as f64 * 1e-6,
+        d.scored_px as f64 / d.top_ups.max(1) as f64,
+        d.strips_capped
+    );
     if let Some(h) = &s.host {
         outln!(
             "  host speed (a fixed workload after each frame, {:.0} us at best): median {:.2}x its best, p90 {:.2}x; \
