@@ -323,8 +323,10 @@ pub fn replay_observing(
     cfg.timing = flowvel_runtime::Timing::Free;
     let clock = SimClock::new(0);
     let (ap_end, our_end) = mem_pipe(1 << 16);
+    // The clock is simulated: the recorder waits for its writer instead of
+    // dropping (a replay runs faster than the writer writes).
     let recorder = match &opts.record {
-        Some(ro) => Some(Rc::new(Recorder::start(ro, &opts.metadata)?)),
+        Some(ro) => Some(Rc::new(Recorder::start(&RecordOptions { lossless: true, ..ro.clone() }, &opts.metadata)?)),
         None => None,
     };
     let (events, ranges) = match &rec.sonar {

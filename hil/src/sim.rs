@@ -711,8 +711,9 @@ fn truth_sample(world: &World, t: Micros) -> TruthSample {
     TruthSample { t_us: t, v_ned: tr.v_ned.into(), p_ned: tr.p_ned.into(), q_wxyz: [tr.q.w, tr.q.i, tr.q.j, tr.q.k] }
 }
 
-/// What a HIL recording says about itself: enough to rebuild its loop.
-fn hil_metadata(s: &Scenario, opts: &HilOptions) -> Vec<(&'static str, String)> {
+/// What a HIL recording says about itself: enough to rebuild its loop
+/// (also what `flowvel replay` writes when it records a HIL recording again).
+pub fn hil_metadata(s: &Scenario, opts: &HilOptions) -> Vec<(&'static str, String)> {
     let mut m = vec![
         ("source", "hil".to_string()),
         ("version", env!("CARGO_PKG_VERSION").to_string()),

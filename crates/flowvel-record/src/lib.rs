@@ -8,8 +8,8 @@
 //! bounded queue with `try_send`, a full queue drops the record and counts
 //! it, and image buffers are recycled through a second queue so the steady
 //! state allocates nothing on the loop's thread. A loop on a simulated clock
-//! (`flowvel replay`) asks for [`RecordOptions::lossless`] instead: it waits
-//! for the writer, so a recording of a replay misses nothing. A write error (disk full, an
+//! (a replay) asks for [`RecordOptions::lossless`] instead: it waits for the
+//! writer, so its recording misses nothing. A write error (disk full, an
 //! unwritable path) stops the recorder with its reason; the flight goes on.
 //!
 //! What the loop *read* is recorded as it came (the MAVLink bytes from the

@@ -86,11 +86,10 @@ pub struct LoopSetup {
     /// The sensor's image rotation, deg (the loop's mount includes it; a
     /// folder's mount is the delivered image's, 0).
     pub rotation: u32,
-    /// What a recording of this replay must carry besides `source`,
-    /// `scenario` and `camera_rotation` to rebuild the same loop: the
-    /// configuration as used (after `--config` and `--set`), HIL flags, a
-    /// folder's camera and mount.
-    pub carry: Vec<(&'static str, String)>,
+    /// What a recording of this replay carries to rebuild the same loop:
+    /// a HIL recording's as `flowvel hil` writes it; else the configuration
+    /// as used (after `--config` and `--set`) and a folder's camera and mount.
+    pub metadata: Vec<(&'static str, String)>,
 }
 
 /// The loop a recording asks for; see [`LoopSetup`].
@@ -108,14 +107,9 @@ pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<LoopSetup> {
             let flag = |k: &str| meta(k).and_then(|v| v.parse::<bool>().ok());
             let opts =
                 HilOptions { reject: flag("reject"), rs_compensation: flag("rs_compensation"), ..Default::default() };
-            let mut carry = Vec::new();
-            for (k, v) in [("reject", opts.reject), ("rs_compensation", opts.rs_compensation)] {
-                if let Some(v) = v {
-                    carry.push((k, v.to_string()));
-                }
-            }
-            let rotation = s.camera.rotation;
-            Ok(LoopSetup { cfg: flowvel_hil::sim::runtime_config(&s, &opts)?, scenario: Some(s), rotation, carry })
+            let metadata = flowvel_hil::sim::hil_metadata(&s, &opts);
+            let (cfg, rotation) = (flowvel_hil::sim::runtime_config(&s, &opts)?, s.camera.rotation);
+            Ok(LoopSetup { cfg, scenario: Some(s), rotation, metadata })
         }
         Some("run") | Some("folder") | None => {
             let text = match (&a.config, meta("config")) {
@@ -127,13 +121,16 @@ pub fn loop_config(rec: &Recording, a: &ReplayArgs) -> Result<LoopSetup> {
             let cfg = Config::parse(&text)?;
             let mut rt = cfg.runtime()?;
             let mut rotation = cfg.camera.rotation;
-            let mut carry = vec![("config", text)];
+            let source = meta("source").unwrap_or_else(|| "folder".into());
+            let mut metadata = vec![("source", source), ("config", text)];
             if let Some(m) = &rec.folder {
                 rt = folder_config(rt, m).map_err(|e| anyhow::anyhow!(e))?;
                 rotation = 0;
-                carry.push((FOLDER_KEY, toml::to_string(m).context("writing the folder's recording.toml")?));
+                metadata.push((FOLDER_KEY, toml::to_string(m).context("writing the folder's recording.toml")?));
             }
-            Ok(LoopSetup { cfg: rt, scenario: None, rotation, carry })
+            metadata.push(("camera_rotation", rotation.to_string()));
+            metadata.push(("version", env!("CARGO_PKG_VERSION").to_string()));
+            Ok(LoopSetup { cfg: rt, scenario: None, rotation, metadata })
         }
         Some(other) => bail!("recording from `{other}`: this version reads hil, run and folder recordings"),
     }
@@ -167,25 +164,15 @@ pub fn read_input(p: &std::path::Path) -> Result<Recording> {
 
 pub fn run(a: &ReplayArgs) -> Result<()> {
     let rec = read_input(&a.input)?;
-    let LoopSetup { cfg, scenario, rotation, carry } = loop_config(&rec, a)?;
+    let LoopSetup { cfg, scenario, mut metadata, .. } = loop_config(&rec, a)?;
     if let Some(dir) = &a.export_folder {
         let meta = rec.folder.clone().unwrap_or_else(|| folder_meta(&cfg));
         let n = flowvel_record::folder::write(&rec, &meta, dir)?;
         outln!("{n} frames and their inputs written to {}", dir.display());
         return Ok(());
     }
-    let metadata = vec![
-        ("source", rec.metadata.get("source").cloned().unwrap_or_else(|| "folder".into())),
-        ("replay_of", rec.source.clone()),
-        ("scenario", scenario.as_ref().map(|s| s.source_text.clone()).unwrap_or_default()),
-        ("scenario_name", scenario.as_ref().map(|s| s.name.clone()).unwrap_or_default()),
-        ("camera_rotation", rotation.to_string()),
-        ("version", env!("CARGO_PKG_VERSION").to_string()),
-    ];
-    let metadata = metadata.into_iter().chain(carry).collect();
-    // The replay's clock is simulated: its recorder waits for the writer.
-    let record = a.record.options().map(|o| flowvel_record::RecordOptions { lossless: true, ..o });
-    let opts = ReplayOptions { record, scenario, metadata };
+    metadata.push(("replay_of", rec.source.clone()));
+    let opts = ReplayOptions { record: a.record.options(), scenario, metadata };
     let pb = progress_bar(a.quiet, "replay");
     let log = replay(&rec, cfg, &opts, &mut |f| pb.set_position((f * 1000.0) as u64))?;
     pb.finish_and_clear();

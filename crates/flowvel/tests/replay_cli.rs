@@ -13,11 +13,17 @@ fn json(p: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
-#[test]
-fn record_replay_and_change_a_parameter() {
-    let dir = std::env::temp_dir().join(format!("flowvel-replay-cli-{}", std::process::id()));
+/// An empty scratch folder for one test.
+fn scratch(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("flowvel-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn record_replay_and_change_a_parameter() {
+    let dir = scratch("replay-cli");
     let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
     let hil = flowvel(&[
         "hil",
@@ -72,9 +78,7 @@ fn record_replay_and_change_a_parameter() {
 /// from it (issue 15: <= 5 mm, <= 0.3 deg).
 #[test]
 fn calibrate_mount_from_a_recording() {
-    let dir = std::env::temp_dir().join(format!("flowvel-cal-rec-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("cal-rec");
     let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
     let hil = flowvel(&["hil", "--scenario", "mountcal", "--duration", "12", "--quiet", "--record", &p("m.mcap")]);
     assert!(hil.status.success(), "{}", String::from_utf8_lossy(&hil.stderr));
@@ -99,9 +103,7 @@ fn calibrate_mount_from_a_recording() {
 /// not only the frames.
 #[test]
 fn a_replay_recorded_again_replays_the_same() {
-    let dir = std::env::temp_dir().join(format!("flowvel-rerecord-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("rerecord");
     let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
     let run = |args: &[&str]| {
         let o = flowvel(args);
