@@ -56,6 +56,12 @@ fn short_of_time_the_loop_keeps_fewer_features_never_when_time_is_free() {
     let dt = r.detection;
     assert!(dt.top_ups > 50 && dt.scored_px > 0 && dt.strips_capped > 0, "{dt:?}");
     assert!(dt.scored_px < dt.top_ups * 640 * 480 / 4, "{dt:?}");
+    // A top-up is charged for the pixels it scores, gradients included (the
+    // first cost model also charged a whole-image gradient pass the detector
+    // no longer makes: 7.3 ms x 8 a top-up, more than a frame). Capped to
+    // what fits, it stays inside the 5 ms frame.
+    let detect = &r.time_ms["detect"];
+    assert!(detect.median < 0.85 * 5.0 && detect.max <= 5.0, "{detect:?}");
     // A deterministic run's compute takes no time: the target stays, and
     // no top-up is cut short.
     let opts = HilOptions { duration_s: Some(3.0), ..Default::default() };

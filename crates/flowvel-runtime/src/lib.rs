@@ -830,9 +830,10 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             if !in_budget {
                 self.counters.detect_forced += 1;
             }
+            // The detector computes the gradients of the rows it scores
+            // (no whole-image pass): its work is the pixels it scored.
             let scanned = self.fs.last_top_up_px();
-            let pixels = if scanned > 0 { scanned + px } else { 0 };
-            let us = self.stage_us(t, Work::Detect { pixels });
+            let us = self.stage_us(t, Work::Detect { pixels: scanned });
             self.times.record(Stage::Detect, us);
             if scanned > 0 && !matches!(self.cfg.timing, Timing::Free) {
                 let per_px = us as f64 / scanned as f64;

@@ -287,7 +287,7 @@ pub enum Work {
     /// Point-levels tracked (each point once per pyramid level it was
     /// tracked on), and pyramid pixels the fallback built on demand.
     Track { point_levels: usize, pyramid_pixels: usize },
-    /// Pixels scored by the top-up plus the base image's gradients when built.
+    /// Pixels scored by the top-up (their gradients included).
     Detect { pixels: usize },
     /// Points into the solve and the rejection's hypotheses.
     Solve { points: usize, hypotheses: usize },
@@ -296,8 +296,13 @@ pub enum Work {
 }
 
 /// Per-unit costs in µs on the reference machine (this project's 2-core
-/// x86 CI machine, release build, medians of the HIL `square` and a
-/// cropped 200 fps flight; `scale` stretches them to a slower CPU).
+/// x86 CI machine, release build; `scale` stretches them to a slower CPU).
+/// Pyramid, track and detect: the medians over the frames of a
+/// deterministic `dash200` flight (`scripts/fit-cost-model.py` on its
+/// `--report` frames.csv, 2026-12-21; the same host's 10th percentiles were
+/// 250 µs/Mpx, 2.4 µs and 4400 µs/Mpx, its speed varies by half from hour
+/// to hour). Solve and I/O from the first fit (issue 17); the solve's
+/// 1.4 µs per point at 34 hypotheses matches that flight's 1.3.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CostModel {
     pub pyramid_us_per_mpx: f64,
@@ -311,9 +316,9 @@ pub struct CostModel {
 impl Default for CostModel {
     fn default() -> Self {
         Self {
-            pyramid_us_per_mpx: 230.0,
-            track_us_per_point_level: 1.6,
-            detect_us_per_mpx: 2900.0,
+            pyramid_us_per_mpx: 375.0,
+            track_us_per_point_level: 3.5,
+            detect_us_per_mpx: 6200.0,
             solve_us_per_point: 0.4,
             solve_us_per_hypothesis_point: 0.03,
             io_us: 20.0,
