@@ -49,8 +49,8 @@ fn short_of_time_the_loop_keeps_fewer_features_never_when_time_is_free() {
     let s = Scenario::load("dash200").unwrap();
     let r = dash200_x8();
     assert!(r.target_cuts > 0, "the target must come down: {r:?}");
-    // Down to the floor, no lower (LoadBudget::default().min_features).
-    assert_eq!(r.feature_target_min, 40, "{r:?}");
+    // Down to the floor, no lower.
+    assert_eq!(r.feature_target_min, flowvel_runtime::LoadBudget::default().min_features, "{r:?}");
     // The top-ups score what is new, not the image (640x480), and some of
     // them are cut short for time.
     let dt = r.detection;

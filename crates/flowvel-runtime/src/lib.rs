@@ -126,7 +126,36 @@ pub struct LoadBudget {
 
 impl Default for LoadBudget {
     fn default() -> Self {
-        Self { high: 0.75, low: 0.5, min_features: 40 }
+        // SPEC section 10, study 5.1: 20 features are enough for the
+        // estimate; four more for the outliers. A floor of 40 left no room
+        // on a host (or a throttled Pi) 1.3x slower than its best: the
+        // target sat on it and the frames overran.
+        Self { high: 0.75, low: 0.5, min_features: 24 }
+    }
+}
+
+impl LoadBudget {
+    /// The feature target after a frame that took `load` of the frame
+    /// interval (`ema`: its smoothed value; `filled`: the features reach the
+    /// target). An overrun cuts at once in proportion to the overload (to
+    /// `high / load` of the target: tracking and solving cost per feature),
+    /// at least a tenth and at most half; a smoothed load above `high` one
+    /// feature a frame; below `low` the target grows by one a frame while
+    /// the features fill it. Always within `min_features..=max` (`max`
+    /// wins). A tenth per overrun took 13 frames, every one overrun, to
+    /// bring the first frames of `dash200` (no prediction yet, every level
+    /// tracked: 2.5 frames' time at --cpu-scale 8) within the frame.
+    pub fn next_target(&self, target: usize, max: usize, load: f64, ema: f64, filled: bool) -> usize {
+        let next = if load > 1.0 {
+            (target as f64 * (self.high / load).clamp(0.5, 0.9)) as usize
+        } else if ema > self.high {
+            target.saturating_sub(1)
+        } else if ema < self.low && filled {
+            target + 1
+        } else {
+            target
+        };
+        next.clamp(self.min_features.min(max), max)
     }
 }
 
@@ -135,7 +164,11 @@ impl Default for LoadBudget {
 /// suppression against a pyramid level's smoothing and decimation): full
 /// detection 1.1-1.3 ms against 0.09 ms for levels 0-1 of 640x480
 /// (0.38 Mpx), this project's CI machine, `cargo bench -p flowvel-vision`.
-/// Only the first detection uses it; later ones use their measured cost.
+/// In the loop a top-up's scored pixel costs 17-27 pyramid pixels, but 20
+/// here caps the first full pass to part of the image at --cpu-scale 8:
+/// its features bunch, their fixes are too uncertain to seed the filter,
+/// and modelled `dash200` waited 185 frames for a seed (13 with 10). Only
+/// the first detection uses it; later ones use their measured cost.
 const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
 /// The entering strips of a top-up are cut to what fits before this share
@@ -890,25 +923,13 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     }
 
     /// Moves the feature target after a frame that took `used_us` on the
-    /// loop's clock ([`LoadBudget`]): an overrun cuts a tenth at once, a
-    /// smoothed load above `high` one feature a frame; below `low` the
-    /// target grows by one a frame while the features fill it.
+    /// loop's clock ([`LoadBudget::next_target`]).
     fn govern_load(&mut self, used_us: u64) {
-        let lb = self.cfg.load;
         let load = used_us as f64 / self.cfg.frame_interval_us.max(1) as f64;
         self.load_ema += 0.1 * (load - self.load_ema);
         let target = self.fs.target();
-        let floor = lb.min_features.min(self.cfg.features.max_features);
-        let next = if load > 1.0 {
-            target - target / 10
-        } else if self.load_ema > lb.high {
-            target.saturating_sub(1)
-        } else if self.load_ema < lb.low && self.fs.features().len() >= target {
-            target + 1
-        } else {
-            target
-        };
-        let next = next.clamp(floor, self.cfg.features.max_features);
+        let filled = self.fs.features().len() >= target;
+        let next = self.cfg.load.next_target(target, self.cfg.features.max_features, load, self.load_ema, filled);
         if next < target {
             self.counters.target_cuts += 1;
         }
@@ -1093,6 +1114,33 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An overrun cuts in proportion to the overload, between a tenth and a
+    /// half; a smoothed load moves the target one feature at a time; the
+    /// floor and the maximum hold.
+    #[test]
+    fn the_load_governor_cuts_in_proportion_and_keeps_its_floor() {
+        let lb = LoadBudget::default();
+        let next = |target, load, ema, filled| lb.next_target(target, 100, load, ema, filled);
+        // 1.25 frames' time: 90 x 0.75 / 1.25 = 54.
+        assert_eq!(next(90, 1.25, 1.0, true), 54);
+        // A large overrun cuts at most half, a small one at least a tenth
+        // (with `high` near 1).
+        assert_eq!(next(90, 1.01, 0.6, true), 66);
+        let lenient = LoadBudget { high: 0.95, ..lb };
+        assert_eq!(lenient.next_target(90, 100, 1.01, 0.6, true), 81);
+        assert_eq!(next(90, 2.5, 1.0, true), 45);
+        // Never below the floor, nor above the maximum.
+        assert_eq!(next(30, 3.0, 1.0, true), lb.min_features);
+        assert_eq!(lb.next_target(30, 10, 3.0, 1.0, true), 10);
+        // In time: one down while the smoothed load is high, one up while it
+        // is low and the features fill the target, else unchanged.
+        assert_eq!(next(50, 0.9, 0.8, true), 49);
+        assert_eq!(next(50, 0.3, 0.4, true), 51);
+        assert_eq!(next(50, 0.3, 0.4, false), 50);
+        assert_eq!(next(50, 0.6, 0.6, true), 50);
+        assert_eq!(next(100, 0.3, 0.4, true), 100);
+    }
 
     /// The frozen-frame test must see any change in the rows it reads: one
     /// byte anywhere in a sampled row (also in a row's tail that is no whole
