@@ -165,10 +165,11 @@ impl LoadBudget {
 /// detection 1.1-1.3 ms against 0.09 ms for levels 0-1 of 640x480
 /// (0.38 Mpx), this project's CI machine, `cargo bench -p flowvel-vision`.
 /// In the loop a top-up's scored pixel costs 17-27 pyramid pixels, but 20
-/// here caps the first full pass to part of the image at --cpu-scale 8:
-/// its features bunch, their fixes are too uncertain to seed the filter,
-/// and modelled `dash200` waited 185 frames for a seed (13 with 10). Only
-/// the first detection uses it; later ones use their measured cost.
+/// here caps the first full pass to part of the image at --cpu-scale 8,
+/// and modelled `dash200` waited 185 frames for a seed (13 with 10): 166
+/// of those fixes were ambiguous while the drone stood still (the filter
+/// seeds from two unambiguous fixes in a row). Only the first detection
+/// uses it; later ones use their measured cost.
 const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
 /// The entering strips of a top-up are cut to what fits before this share
