@@ -200,9 +200,18 @@ impl Mark {
     /// this one's) are taken out of the CPU time and left in once.
     pub fn scaled_us(&self, scale: f64) -> f64 {
         let wall = self.wall_us();
-        match (self.cpu_ns, thread_cpu_ns()) {
+        let c1 = thread_cpu_ns();
+        self.scaled_at(wall, c1, CPU_READS.with(Cell::get), scale)
+    }
+
+    /// [`Mark::scaled_us`] with the clocks read by the caller: `wall` µs
+    /// since the mark, the thread's CPU clock `c1` ns and its read count
+    /// `reads_now` (which includes the read of `c1`). Split out so the rule
+    /// is tested with clocks that do not depend on the host's load.
+    fn scaled_at(&self, wall: f64, c1: Option<u64>, reads_now: u64, scale: f64) -> f64 {
+        match (self.cpu_ns, c1) {
             (Some(c0), Some(c1)) => {
-                let reads = CPU_READS.with(Cell::get).saturating_sub(self.reads + 1);
+                let reads = reads_now.saturating_sub(self.reads + 1);
                 let cpu = (c1.saturating_sub(c0) as f64 * 1e-3).min(wall);
                 scale_work(wall, cpu, reads as f64 * cpu_read_us(), scale)
             }
@@ -366,17 +375,36 @@ mod tests {
     #[test]
     fn a_scaled_mark_scales_the_threads_work_not_its_waiting() {
         let m = Mark::now(&Timing::Measured { scale: 8.0 });
-        assert!(m.cpu_ns.is_some(), "this platform has a thread CPU clock");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        // Asleep the thread does no work: 20 ms stay about 20 ms, not 160.
-        let (scaled, wall) = (m.scaled_us(8.0), m.wall_us());
-        assert!(scaled >= 20_000.0 && scaled < 1.5 * wall + 2_000.0, "scaled {scaled} wall {wall}");
+        let c0 = m.cpu_ns;
+        assert!(c0.is_some(), "this platform has a thread CPU clock");
+        let c0 = c0.unwrap_or(0);
+        let read = cpu_read_us();
+        // Asleep (injected clocks: 20 ms of wall, 5 µs of CPU, the read of
+        // c1 the only one): 20 ms stay about 20 ms, not 160.
+        let asleep = m.scaled_at(20_000.0, Some(c0 + 5_000), m.reads + 1, 8.0);
+        assert!((asleep - (20_000.0 + 7.0 * 5.0)).abs() < 1e-6, "{asleep}");
+        // Busy (20 ms of wall, 20 ms of CPU): x 8.
+        let busy = m.scaled_at(20_000.0, Some(c0 + 20_000_000), m.reads + 1, 8.0);
+        assert!((busy - 160_000.0).abs() < 1e-6, "{busy}");
+        // Half of it preempted: the work x 8, the rest once.
+        let half = m.scaled_at(20_000.0, Some(c0 + 10_000_000), m.reads + 1, 8.0);
+        assert!((half - 90_000.0).abs() < 1e-6, "{half}");
+        // 100 reads in between count once: 100 x read off the x 8.
+        let reads = m.scaled_at(20_000.0, Some(c0 + 20_000_000), m.reads + 101, 8.0);
+        assert!((reads - (160_000.0 - 700.0 * read)).abs() < 1e-6, "{reads}");
+        // A CPU clock ahead of the wall (a coarse clock) is capped at the wall.
+        let ahead = m.scaled_at(20_000.0, Some(c0 + 30_000_000), m.reads + 1, 8.0);
+        assert!((ahead - 160_000.0).abs() < 1e-6, "{ahead}");
+        // Without a CPU clock at the end: the wall x scale.
+        assert!((m.scaled_at(1_000.0, None, 0, 8.0) - 8_000.0).abs() < 1e-9);
         // Unscaled (the target), the mark is the wall clock alone.
         let u = Mark::now(&Timing::Measured { scale: 1.0 });
         assert!(u.cpu_ns.is_none());
         // Work counts x scale: spin until the thread has used 2 ms of CPU.
         let w = Mark::now(&Timing::Measured { scale: 8.0 });
         let c0 = w.cpu_ns.unwrap_or(0);
+        // (The real clocks only here: spinning for 2 ms of CPU is a lower
+        // bound the host's load cannot break.)
         // Work, not clock reads (those count once): check the clock rarely.
         let mut x = 1u64;
         while thread_cpu_ns().unwrap_or(u64::MAX) < c0 + 2_000_000 {
