@@ -362,13 +362,16 @@ impl Rejector {
         let best_score = self.cands[..self.n_cands].first().map_or(0.0, |c| c.0);
         let sigma = best_score / (-2.0 * (1.0 - CANDIDATE_QUANTILE).ln()).sqrt();
         let slack = DISTINCT_SIGMAS * sigma * d;
-        let distinct = |a: &Vector3<f64>, b: &Vector3<f64>| !same_motion(a, b, d) && (a - b).norm() > slack;
+        let shared_tol = self.cfg.misfit_sigmas * sigma;
         // The other motions: candidates that are not the consensus.
         let mut alts = [Vector3::zeros(); MAX_CANDIDATES];
         let mut n_alts = 0;
         let mut ambiguous = false;
         for &(score, v) in &self.cands[..self.n_cands] {
-            if distinct(&v, &consensus) {
+            let distinct = !same_motion(&v, &consensus, d)
+                && (v - consensus).norm() > slack
+                && !self.support_is_shared(&v, score, &consensus, shared_tol);
+            if distinct {
                 ambiguous |= score <= AMBIGUITY_RATIO * best_score;
                 alts[n_alts] = v;
                 n_alts += 1;
@@ -407,6 +410,26 @@ impl Rejector {
         st.ambiguous = ambiguous;
         st.chose_alternative = chose;
         Ok((s, st))
+    }
+
+    /// Whether most of the points a candidate `v` fits best (those with a
+    /// misfit at or below its `score`, the CANDIDATE_QUANTILE share) also
+    /// fit `consensus` within `tol`: then the two are one motion as the
+    /// image sees it, however far apart in velocity. The flow barely
+    /// observes the speed along the optical axis near the image centre, so
+    /// at rest a hypothesis with a decimetre per second of climb and its
+    /// focus of expansion among a quarter of the features scores as well as
+    /// the consensus on that quarter; a crowd or another plane is fitted by
+    /// points the consensus misses.
+    fn support_is_shared(&self, v: &Vector3<f64>, score: f64, consensus: &Vector3<f64>, tol: f64) -> bool {
+        let (mut own, mut shared) = (0usize, 0usize);
+        for (f, b) in self.feats.iter().zip(&self.bases) {
+            if f.usable && b.misfit(v) <= score {
+                own += 1;
+                shared += usize::from(b.misfit(consensus) <= tol);
+            }
+        }
+        2 * shared > own
     }
 
     /// Every usable point in again, for another run with another reference.
