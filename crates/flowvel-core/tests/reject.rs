@@ -197,3 +197,30 @@ fn a_crowd_holding_the_majority_loses_to_a_prior() {
     assert!(!st2.chose_alternative);
     assert!((s2.v_cam - alone.v_cam).norm() < 0.05);
 }
+
+/// At rest with few features (the first second of a flight on a slow core)
+/// two-point hypotheses that climb or sink a little fit the quarter of the
+/// features around their focus of expansion as well as the consensus does:
+/// that support is the consensus's own, not a second motion, so the frame
+/// is not ambiguous (the filter seeds only from unambiguous fixes).
+#[test]
+fn at_rest_a_climbing_hypothesis_is_not_a_second_motion() {
+    let plane = Plane::level(1.0).unwrap();
+    let g = Geometry { plane, omega_cam: Vector3::zeros(), lever_cam: Vector3::zeros() };
+    let mut rej = Rejector::new(64, RejectConfig::default());
+    let mut ambiguous = 0;
+    for seed in 0..40 {
+        let mut rng = Rng::new(seed);
+        // The cropped 200 fps mode (f = 1357 px, 640 x 480) and 0.1 px of
+        // tracking noise a frame: 0.015 /s.
+        let mut pts = scene(&mut rng, &plane, &Vector3::zeros(), &Vector3::zeros(), 24, 0.236, 0.177);
+        for p in &mut pts {
+            p.xdot.x += rng.gauss(0.015);
+            p.xdot.y += rng.gauss(0.015);
+        }
+        let (sol, st) = rej.solve_backward(&pts, &g).unwrap();
+        assert!(sol.v_cam.xy().norm() < 0.05, "seed {seed}: {}", sol.v_cam);
+        ambiguous += usize::from(st.ambiguous);
+    }
+    assert!(ambiguous <= 2, "{ambiguous} of 40 frames at rest were ambiguous");
+}
