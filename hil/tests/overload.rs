@@ -6,23 +6,39 @@
 
 use flowvel_hil::{Hil, HilOptions, Scenario};
 
-fn fly_modelled(s: &Scenario, scale: f64) -> flowvel_hil::FlightSummary {
-    let opts = HilOptions { cpu_scale: Some(scale), modelled: true, duration_s: Some(6.0), ..Default::default() };
+fn fly_modelled(s: &Scenario, scale: f64, duration_s: Option<f64>) -> flowvel_hil::FlightSummary {
+    let opts = HilOptions { cpu_scale: Some(scale), modelled: true, duration_s, ..Default::default() };
     Hil::build(s, &opts).unwrap().run(&mut |_| {}).summary()
 }
 
-/// The modelled x8 `dash200` flight, flown once for the tests that read it
-/// (it is deterministic: `modelled_timing_is_deterministic`).
+/// The whole modelled x8 `dash200` flight, flown once for the tests that
+/// read it (it is deterministic: `modelled_timing_is_deterministic`).
 fn dash200_x8() -> &'static flowvel_hil::FlightSummary {
     static R: std::sync::OnceLock<flowvel_hil::FlightSummary> = std::sync::OnceLock::new();
-    R.get_or_init(|| fly_modelled(&Scenario::load("dash200").unwrap(), 8.0))
+    R.get_or_init(|| fly_modelled(&Scenario::load("dash200").unwrap(), 8.0, None))
+}
+
+/// Issue 16's budget: on a Pi-class core (x8) the cropped 200 fps dash at
+/// 1 m and 6 m/s keeps every frame and overruns at most 1 % of them. Before
+/// the proportional governor it dropped 12 and overran 29; before the
+/// unpredicted frames were fitted to the budget its second frame tracked 67
+/// features through every level (7.5 ms of 4.85) and dropped one.
+#[test]
+fn a_pi_class_core_keeps_every_frame_of_the_200_fps_dash() {
+    let r = dash200_x8();
+    let ctx = format!("{:?} max {:?} no_fix {:?}", r.rms_m_s, r.max_err_m_s, r.no_fix);
+    assert_eq!(r.dropped, 0, "{ctx}");
+    assert!(r.overruns as f64 <= 0.01 * r.frames as f64, "{} overruns of {} frames ({ctx})", r.overruns, r.frames);
+    assert!(r.fixes as f64 >= 0.95 * r.frames as f64, "{} fixes of {} frames ({ctx})", r.fixes, r.frames);
+    assert!(r.rms_m_s.horizontal < 0.04 && r.max_err_m_s.horizontal <= 0.2, "{ctx}");
+    assert!(r.v_max_m_s >= 5.9, "v_max {} ({ctx})", r.v_max_m_s);
 }
 
 #[test]
-fn a_pi_class_core_at_200_fps_drops_frames_not_accuracy() {
+fn an_overloaded_core_drops_frames_not_accuracy() {
     let s = Scenario::load("dash200").unwrap();
-    for scale in [8.0, 10.0] {
-        let r = if scale == 8.0 { dash200_x8().clone() } else { fly_modelled(&s, scale) };
+    for scale in [16.0, 20.0] {
+        let r = fly_modelled(&s, scale, Some(6.0));
         let ctx = format!("scale {scale}: {:?} max {:?} no_fix {:?}", r.rms_m_s, r.max_err_m_s, r.no_fix);
         assert!(r.dropped > 0 && r.overruns > 0, "the case must overload: {ctx}");
         assert!(r.max_err_m_s.horizontal <= 0.5, "{ctx}");
@@ -30,6 +46,8 @@ fn a_pi_class_core_at_200_fps_drops_frames_not_accuracy() {
         assert!(r.fixes as f64 >= 0.5 * r.frames as f64, "fixes still flow: {} of {} ({ctx})", r.fixes, r.frames);
         // The dash reaches 6 m/s; the estimate follows it within 10 %.
         assert!(r.v_max_m_s >= 5.9, "v_max {} ({ctx})", r.v_max_m_s);
+        // Down to the floor, no lower.
+        assert_eq!(r.feature_target_min, flowvel_runtime::LoadBudget::default().min_features, "{ctx}");
     }
 }
 
@@ -49,8 +67,9 @@ fn short_of_time_the_loop_keeps_fewer_features_never_when_time_is_free() {
     let s = Scenario::load("dash200").unwrap();
     let r = dash200_x8();
     assert!(r.target_cuts > 0, "the target must come down: {r:?}");
-    // Down to the floor, no lower.
-    assert_eq!(r.feature_target_min, flowvel_runtime::LoadBudget::default().min_features, "{r:?}");
+    // Down to what fits (25 features at x8), never below the floor.
+    let floor = flowvel_runtime::LoadBudget::default().min_features;
+    assert!(r.feature_target_min >= floor && r.feature_target_min < 50, "{r:?}");
     // The top-ups score what is new, not the image (640x480), and some of
     // them are cut short for time.
     let dt = r.detection;

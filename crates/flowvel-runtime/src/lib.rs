@@ -172,6 +172,13 @@ impl LoadBudget {
 /// uses it; later ones use their measured cost.
 const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
+/// Tracking one feature through one pyramid level costs about this many
+/// pyramid pixels: 30-38 µs a feature-level against 0.0036-0.0048 µs a
+/// pyramid pixel in the first frames of `dash200` at --cpu-scale 8
+/// (`--report`), 9300 in the cost model. Only a frame tracked without a
+/// prediction before any tracking was measured uses it.
+const TRACK_LEVEL_PER_PYRAMID_PX: f64 = 8000.0;
+
 /// The entering strips of a top-up are cut to what fits before this share
 /// of the frame interval ([`FeatureSet::set_strip_cap`]): the strips of the
 /// frames since the last top-up add up, and a starving loop cannot defer
@@ -432,6 +439,8 @@ pub struct Runtime<C: Clock, T: Transport, I: I2c> {
     load_ema: f64,
     /// Detection's cost per scored pixel on the loop's clock, smoothed.
     detect_us_per_px: Option<f64>,
+    /// Tracking's cost per feature and pyramid level on the loop's clock, smoothed.
+    track_us_per_level: Option<f64>,
     publisher: Publisher,
     last_frame_us: Option<Micros>,
     /// Checksum of the last frame taken as the reference (frozen-frame test).
@@ -563,6 +572,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             step_cost_us: 0.0,
             load_ema: 0.0,
             detect_us_per_px: None,
+            track_us_per_level: None,
             publisher,
             last_frame_us: None,
             last_frame_sum: None,
@@ -835,6 +845,9 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         self.times.record(Stage::Pyramid, us);
         let pyr_us_per_px = us as f64 / pyr_px.max(1) as f64;
 
+        if !predicted && self.fs.frame_times().is_some() {
+            self.fit_unpredicted(start, pyr_us_per_px);
+        }
         let outcome = match self.fs.frame_times() {
             Some((t0, t1)) => self.fix_interval(t0, t1, levels),
             None if gap => Err(NoFix::Gap),
@@ -921,6 +934,32 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         let left = self.cfg.frame_interval_us as f64 * share - self.on_clock(start) as f64;
         let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
         (per_px > 0.0 && per_px.is_finite()).then(|| left.max(0.0) / per_px)
+    }
+
+    /// Keeps as many features as a frame without a prediction can track
+    /// before `load.high` of the frame interval, never fewer than
+    /// `load.min_features`, by lowering the target (the governor raises it
+    /// again). Without a prediction every level is tracked, twice the cost
+    /// per feature of a predicted frame, and the governor learns of it only
+    /// from the overrun: the second frame of modelled `dash200` at
+    /// --cpu-scale 8 tracked its 67 features in 7.5 ms of a 4.85 ms interval
+    /// and the camera dropped the next frame. Nothing when compute takes no
+    /// time on the loop's clock.
+    fn fit_unpredicted(&mut self, start: Mark, pyr_us_per_px: f64) {
+        if matches!(self.cfg.timing, Timing::Free) {
+            return;
+        }
+        let per_level = self.track_us_per_level.unwrap_or(pyr_us_per_px * TRACK_LEVEL_PER_PYRAMID_PX);
+        let per_feature = per_level * (self.cfg.features.lk.max_level + 1) as f64;
+        if !(per_feature > 0.0 && per_feature.is_finite()) {
+            return;
+        }
+        let left = self.cfg.frame_interval_us as f64 * self.cfg.load.high - self.on_clock(start) as f64;
+        let fit = ((left.max(0.0) / per_feature) as usize).max(self.cfg.load.min_features);
+        if fit < self.fs.features().len() {
+            self.fs.set_target(fit.min(self.fs.target()));
+            self.counters.target_cuts += 1;
+        }
     }
 
     /// Moves the feature target after a frame that took `used_us` on the
@@ -1024,6 +1063,12 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             if retried > 0 { (levels.min(full) + 1..=full).map(|l| 2 * (px >> (2 * l))).sum() } else { 0 };
         let us = self.stage_us(t, Work::Track { point_levels, pyramid_pixels });
         self.times.record(Stage::Track, us);
+        // Without a fallback (whose coarse levels cost per pixel) the time is
+        // all feature-levels.
+        if retried == 0 && point_levels > 0 && !matches!(self.cfg.timing, Timing::Free) {
+            let per = us as f64 / point_levels as f64;
+            self.track_us_per_level = Some(self.track_us_per_level.map_or(per, |a| a + 0.2 * (per - a)));
+        }
         self.counters.retracked += retried as u64;
         if tracked.is_err() {
             return Err(NoFix::TooFewTracks);
