@@ -11,9 +11,13 @@ use nalgebra::Vector3;
 const SIGMA: f64 = 3e-3; // flow noise, 1/s (about 0.05 px at 30 fps, f = 500 px)
 
 fn noisy(rng: &mut Rng, pts: &mut [FeatureMotion]) {
+    noisy_by(rng, pts, SIGMA);
+}
+
+fn noisy_by(rng: &mut Rng, pts: &mut [FeatureMotion], sigma: f64) {
     for p in pts {
-        p.xdot.x += rng.gauss(SIGMA);
-        p.xdot.y += rng.gauss(SIGMA);
+        p.xdot.x += rng.gauss(sigma);
+        p.xdot.y += rng.gauss(sigma);
     }
 }
 
@@ -214,10 +218,7 @@ fn at_rest_a_climbing_hypothesis_is_not_a_second_motion() {
         // The cropped 200 fps mode (f = 1357 px, 640 x 480) and 0.1 px of
         // tracking noise a frame: 0.015 /s.
         let mut pts = scene(&mut rng, &plane, &Vector3::zeros(), &Vector3::zeros(), 24, 0.236, 0.177);
-        for p in &mut pts {
-            p.xdot.x += rng.gauss(0.015);
-            p.xdot.y += rng.gauss(0.015);
-        }
+        noisy_by(&mut rng, &mut pts, 0.015);
         let (sol, st) = rej.solve_backward(&pts, &g).unwrap();
         assert!(sol.v_cam.xy().norm() < 0.05, "seed {seed}: {}", sol.v_cam);
         ambiguous += usize::from(st.ambiguous);

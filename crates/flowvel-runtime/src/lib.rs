@@ -172,6 +172,12 @@ impl LoadBudget {
 /// uses it; later ones use their measured cost.
 const DETECT_PER_PYRAMID_PX: f64 = 10.0;
 
+/// A measured cost per unit of work, smoothed over frames (the first
+/// measurement as it is).
+fn smoothed(prev: Option<f64>, x: f64) -> f64 {
+    prev.map_or(x, |a| a + 0.2 * (x - a))
+}
+
 /// Tracking one feature through one pyramid level costs about this many
 /// pyramid pixels: 30-38 µs a feature-level against 0.0036-0.0048 µs a
 /// pyramid pixel in the first frames of `dash200` at --cpu-scale 8
@@ -884,7 +890,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
             self.times.record(Stage::Detect, us);
             if scanned > 0 && !matches!(self.cfg.timing, Timing::Free) {
                 let per_px = us as f64 / scanned as f64;
-                self.detect_us_per_px = Some(self.detect_us_per_px.map_or(per_px, |a| a + 0.2 * (per_px - a)));
+                self.detect_us_per_px = Some(smoothed(self.detect_us_per_px, per_px));
             }
         } else if want {
             self.counters.detect_deferred += 1;
@@ -928,12 +934,19 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     /// `DETECT_PER_PYRAMID_PX`); `None` when compute takes no time on the
     /// loop's clock or the cost is not known.
     fn detect_px_until(&self, share: f64, start: Mark, pyr_us_per_px: f64) -> Option<f64> {
-        if matches!(self.cfg.timing, Timing::Free) {
+        let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
+        self.units_until(share, start, per_px)
+    }
+
+    /// How many units of work costing `per_unit_us` each fit before `share`
+    /// of the frame interval is used; `None` when compute takes no time on
+    /// the loop's clock or the cost is not a positive number.
+    fn units_until(&self, share: f64, start: Mark, per_unit_us: f64) -> Option<f64> {
+        if matches!(self.cfg.timing, Timing::Free) || !(per_unit_us > 0.0 && per_unit_us.is_finite()) {
             return None;
         }
         let left = self.cfg.frame_interval_us as f64 * share - self.on_clock(start) as f64;
-        let per_px = self.detect_us_per_px.unwrap_or(pyr_us_per_px * DETECT_PER_PYRAMID_PX);
-        (per_px > 0.0 && per_px.is_finite()).then(|| left.max(0.0) / per_px)
+        Some(left.max(0.0) / per_unit_us)
     }
 
     /// Keeps as many features as a frame without a prediction can track
@@ -946,16 +959,12 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
     /// and the camera dropped the next frame. Nothing when compute takes no
     /// time on the loop's clock.
     fn fit_unpredicted(&mut self, start: Mark, pyr_us_per_px: f64) {
-        if matches!(self.cfg.timing, Timing::Free) {
-            return;
-        }
         let per_level = self.track_us_per_level.unwrap_or(pyr_us_per_px * TRACK_LEVEL_PER_PYRAMID_PX);
         let per_feature = per_level * (self.cfg.features.lk.max_level + 1) as f64;
-        if !(per_feature > 0.0 && per_feature.is_finite()) {
+        let Some(fit) = self.units_until(self.cfg.load.high, start, per_feature) else {
             return;
-        }
-        let left = self.cfg.frame_interval_us as f64 * self.cfg.load.high - self.on_clock(start) as f64;
-        let fit = ((left.max(0.0) / per_feature) as usize).max(self.cfg.load.min_features);
+        };
+        let fit = (fit as usize).max(self.cfg.load.min_features);
         if fit < self.fs.features().len() {
             self.fs.set_target(fit.min(self.fs.target()));
             self.counters.target_cuts += 1;
@@ -1067,7 +1076,7 @@ impl<C: Clock, T: Transport, I: I2c> Runtime<C, T, I> {
         // all feature-levels.
         if retried == 0 && point_levels > 0 && !matches!(self.cfg.timing, Timing::Free) {
             let per = us as f64 / point_levels as f64;
-            self.track_us_per_level = Some(self.track_us_per_level.map_or(per, |a| a + 0.2 * (per - a)));
+            self.track_us_per_level = Some(smoothed(self.track_us_per_level, per));
         }
         self.counters.retracked += retried as u64;
         if tracked.is_err() {
